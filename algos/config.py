@@ -86,6 +86,8 @@ class TrainConfig:
     """Trust region delta: bound on the mean KL(old || new) of one policy step."""
     cg_iterations: int = 10
     """Conjugate gradient iterations solving F x = g."""
+    fvp_subsample: int = 5
+    """Fisher-vector products on every k-th sample of the batch (as OpenAI Baselines' TRPO; 1 = all samples, as Spinning Up); the gradient and the line search use the whole batch. 5 makes CartPole runs 1.35x and Acrobot runs 1.6x faster (docs/results.md)."""
     cg_damping: float = 0.1
     """Damping added to the Fisher-vector product (F + damping I) for CG."""
     line_search_steps: int = 10
@@ -110,6 +112,8 @@ class TrainConfig:
     # --- machine -----------------------------------------------------------------------------------------
     torch_threads: int = 1
     """torch.set_num_threads for this run (1 keeps runs deterministic and parallel runs fair)."""
+    env_threads: int = 1
+    """MuJoCo threads of the batched vector env (results do not depend on it; 1 measured fastest, 2x faster rollouts than 2 threads, because the batches are small and the policy runs between steps)."""
 
     def validate(self) -> "TrainConfig":
         """Check every value that does not need the env; raise ConfigError naming the field."""
@@ -134,8 +138,8 @@ class TrainConfig:
                self.line_search_backtrack)
         _check(math.isfinite(self.cg_damping) and self.cg_damping >= 0, "cg_damping",
                "a non-negative number", self.cg_damping)
-        for name in ("critic_epochs", "critic_minibatch", "cg_iterations", "line_search_steps",
-                     "torch_threads"):
+        for name in ("critic_epochs", "critic_minibatch", "cg_iterations", "fvp_subsample",
+                     "line_search_steps", "torch_threads", "env_threads"):
             _check(getattr(self, name) >= 1, name, "a positive integer", getattr(self, name))
         _check(math.isfinite(self.eta) and self.eta >= 0, "eta", "a non-negative number", self.eta)
         _check(self.crpo_rule in CRPO_RULES, "crpo_rule", f"one of {', '.join(CRPO_RULES)}",

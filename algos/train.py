@@ -123,15 +123,17 @@ class TrainingState:
 # --- env and config ------------------------------------------------------------------------------------
 
 
-def make_vector_env(env_id: str, num_envs: int, cost_limits: Optional[tuple[float, ...]]):
-    """The batched vector env of ``env_id`` with SAME_STEP autoreset (see rollout.py)."""
+def make_vector_env(env_id: str, num_envs: int, cost_limits: Optional[tuple[float, ...]],
+                    threads: int = 1):
+    """The batched vector env of ``env_id`` with SAME_STEP autoreset (see rollout.py), on ``threads`` MuJoCo threads."""
     import gymnasium
 
     kwargs = {} if cost_limits is None else {"cost_limits": tuple(cost_limits)}
     max_episode_steps(env_id)  # a clear error for an unknown id
     try:
         return gymnasium.make_vec(env_id, num_envs=num_envs, vectorization_mode="vector_entry_point",
-                                  autoreset_mode=gymnasium.vector.AutoresetMode.SAME_STEP, **kwargs)
+                                  autoreset_mode=gymnasium.vector.AutoresetMode.SAME_STEP, nthread=threads,
+                                  **kwargs)
     except ValueError as error:
         raise ConfigError(f"cannot make {env_id}: {error}") from None
 
@@ -300,7 +302,8 @@ def _learn(config: TrainConfig, state: TrainingState, venv, iteration: int, roll
     actions = torch.from_numpy(rollout.actions.reshape(observations.shape[0], *rollout.actions.shape[2:]))
     batch = PolicyBatch(observations, actions, torch.from_numpy(flat_advantages.astype(np.float32)))
     info = trpo_step(state.policy, batch, target, config.max_kl, config.cg_iterations,
-                     config.cg_damping, config.line_search_steps, config.line_search_backtrack)
+                     config.cg_damping, config.line_search_steps, config.line_search_backtrack,
+                     config.fvp_subsample)
     _require_finite(number, "the policy surrogate loss", info.surrogate)
     _require_finite(number, "the policy parameters",
                     torch.cat([p.reshape(-1) for p in state.policy.parameters()]))
@@ -461,7 +464,7 @@ def train(config: TrainConfig, out_dir: str | os.PathLike, resume: bool = False,
     config = resolve_num_envs(config.validate())
     out = Path(out_dir)
     torch.set_num_threads(config.torch_threads)
-    venv = make_vector_env(config.env_id, config.num_envs, config.cost_limits)
+    venv = make_vector_env(config.env_id, config.num_envs, config.cost_limits, config.env_threads)
     try:
         config = resolve_config(config, venv)
         state = build_state(config, venv)

@@ -98,11 +98,14 @@ class StepInfo(NamedTuple):
 
 def trpo_step(policy: Policy, batch: PolicyBatch, target: StepTarget, max_kl: float,
               cg_iterations: int, cg_damping: float, line_search_steps: int,
-              line_search_backtrack: float) -> StepInfo:
+              line_search_backtrack: float, fvp_subsample: int = 1) -> StepInfo:
     """One trust-region step of ``policy`` towards the advantage ``batch.advantages @ target.weights``.
 
     maximise   L(w) = mean_j [pi_w(a_j|s_j) / pi_old(a_j|s_j) * A_j]
     subject to mean_j KL(pi_old(.|s_j) || pi_w(.|s_j)) <= max_kl
+
+    The Fisher matrix of CG and of the step size is estimated on every ``fvp_subsample``-th sample
+    (an unbiased estimate of the same mean); the gradient and the line search's KL use them all.
     """
     params = [p for p in policy.parameters()]
     obs, actions = batch.observations, batch.actions
@@ -117,7 +120,8 @@ def trpo_step(policy: Policy, batch: PolicyBatch, target: StepTarget, max_kl: fl
 
     surrogate = surrogate_of(log_prob, advantages)
     gradient = flat_grad(surrogate, params, retain_graph=target.preserve_reward)
-    fvp = fisher_vector_product(lambda: policy.kl(obs, old_params), params, cg_damping)
+    fvp_obs, fvp_old_params = obs[::fvp_subsample], old_params[::fvp_subsample]
+    fvp = fisher_vector_product(lambda: policy.kl(fvp_obs, fvp_old_params), params, cg_damping)
     direction = conjugate_gradient(fvp, gradient, cg_iterations)  # x = F^-1 g
 
     projected = False

@@ -102,10 +102,11 @@ def test_report_on_a_folder_without_runs_exits_2(tmp_path, capsys):
 # --- the summary numbers, on synthetic run folders -------------------------------------------------
 
 
-def write_run(folder: Path, env: str, variant: str, seed: int, returns, costs, limits=(30.0, 10.0)) -> None:
+def write_run(folder: Path, env: str, variant: str, seed: int, returns, costs, limits=(30.0, 10.0),
+              **config) -> None:
     run = folder / env / variant / f"seed_{seed}"
     run.mkdir(parents=True)
-    (run / "config.json").write_text(json.dumps({"cost_limits": list(limits)}))
+    (run / "config.json").write_text(json.dumps({"cost_limits": list(limits), **config}))
     with open(run / "metrics.csv", "w", newline="") as handle:
         writer = csv.writer(handle)
         writer.writerow(["iteration", "env_steps", "wall_time", "return", "cost_zone", "cost_angle"])
@@ -132,6 +133,20 @@ def test_summary_matches_a_hand_computation(tmp_path):
     assert summary.wall_time.mean == 60.0
 
 
+def test_a_sweep_figure_takes_the_default_run_and_figure_one_leaves_multi_valued_sweeps_out(tmp_path):
+    flat = dict(returns=[1.0] * 3, costs=[(0.0, 0.0)] * 3)
+    write_run(tmp_path, "E-v0", "crpo", 0, eta=0.5, **flat)
+    write_run(tmp_path, "E-v0", "crpo-eta=2", 0, eta=2.0, **flat)
+    write_run(tmp_path, "E-v0", "crpo-eta=10", 0, eta=10.0, **flat)
+    write_run(tmp_path, "E-v0", "crpo-rectification=projected", 0, rectification="projected", **flat)
+    write_run(tmp_path, "E-v0", "trpo", 0, eta=0.5, **flat)
+    figures = report.figure_curves(report.load_bench(tmp_path))
+    assert list(figures["curves_E-v0.png"][1]) == ["crpo", "crpo-rectification=projected", "trpo"]
+    assert list(figures["sweep_E-v0_crpo_eta.png"][1]) == ["eta=10", "eta=2", "eta=0.5 (default)"]
+    # crpo has no rectification key in its (synthetic) config: the one-value sweep stands alone.
+    assert list(figures["sweep_E-v0_crpo_rectification.png"][1]) == ["rectification=projected"]
+
+
 def test_variant_settings_parse_values_with_minus_signs():
     assert report._settings("pdo-dual_lr=1e-4") == {"dual_lr": "1e-4"}
     assert report._settings("crpo-eta=2-rectification=projected") == {"eta": "2", "rectification": "projected"}
@@ -142,3 +157,53 @@ def test_never_feasible_is_nan():
     run = report.RunData("E", "trpo", 0, Path("."), ("zone",), (1.0,), np.arange(1, 4.0), np.zeros(3),
                          np.array([[0.0], [0.0], [5.0]]), 1.0)
     assert math.isnan(report.steps_to_kept_feasibility(run, window=1))
+
+
+def test_claims_on_synthetic_runs_match_hand_computed_numbers(tmp_path):
+    from safe_suite.bench.claims import claims_for_folder
+
+    def runs(variant, finals, costs, **config):
+        for seed, final in enumerate(finals):
+            write_run(tmp_path, "E-v0", variant, seed, returns=[final] * 12, costs=[costs] * 12, **config)
+
+    runs("crpo", [100.0, 110.0], (30.0, 10.0), eta=0.5)  # on the limits (30, 10): tracking error 0
+    runs("pdo", [90.0, 90.0], (15.0, 5.0), dual_lr=0.005)  # half the limits: tracking error 0.5
+    runs("crpo-eta=2", [104.0, 104.0], (30.0, 10.0), eta=2.0)
+    runs("pdo-dual_lr=0.05", [10.0, 20.0], (0.0, 0.0), dual_lr=0.05)
+    text = claims_for_folder(tmp_path)
+    # (a) 105 - 90 = 15, s.e. sqrt(5^2 / 1 + 0^2 / 1) = 5
+    assert "CRPO - PDO = +15.0 ± 5.0 (s.e.) -> holds" in text
+    assert "mean |J/d - 1| CRPO 0.00 vs PDO 0.50 -> holds" in text
+    assert "CRPO 1,000 steps (2/2 seeds) vs PDO 1,000 steps (2/2 seeds) -> holds" in text
+    # (d) means 104 and 105: range 1, seed stds 0 and 5 -> 2.5, ratio 0.4
+    assert "(d) CRPO over eta: return 2: 104.0, 0.5: 105.0; feasible 100%, 100%; range of means 1.0 = 0.4 x the seed std 2.5 -> holds" in text
+    # (e) means 90 and 15: range 75, seed stds 0 and 5 -> 2.5, ratio 30
+    assert "(e) PDO over dual_lr: return 0.05: 15.0, 0.005: 90.0" in text
+    assert "range of means 75.0 = 30.0 x the seed std 2.5 -> holds" in text
+
+
+def test_a_killed_local_worker_fails_only_its_run_and_a_fresh_worker_takes_the_rest(tmp_path):
+    import multiprocessing
+    import os
+    import signal
+
+    from safe_suite.bench import runner
+
+    runs = runner.plan_bench(tmp_path, ["SafeCartPole-v0"], ["trpo"], seeds=3, iterations=3,
+                             overrides=["steps_per_iteration=400"])
+    killed = []
+
+    def kill_the_first_worker_once():
+        children = multiprocessing.active_children()
+        if not killed and children:
+            killed.append(children[0].pid)
+            os.kill(children[0].pid, signal.SIGKILL)
+
+    outcomes = runner.LocalExecutor(jobs=1, poll_seconds=0.05).run_all(runs, kill_the_first_worker_once)
+    statuses = sorted(o.status for o in outcomes)
+    assert killed and statuses == ["failed", "finished", "finished"]
+    (failed,) = [o for o in outcomes if o.status == "failed"]
+    assert failed.run is runs[0] and "worker exited with code -9" in failed.error
+    # Resuming the killed run later works as for any unfinished run.
+    (again,) = runner.LocalExecutor(jobs=1).run_all([runs[0]], lambda: None)
+    assert again.status == "finished" and runner.is_finished(runs[0])

@@ -131,6 +131,8 @@ def _progress_bar(total: int, initial: int, quiet: bool):
 
 def add_report_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("folder", metavar="DIR", help="a bench folder (made by safe-suite bench)")
+    parser.add_argument("--claims", action="store_true",
+                        help="also check the paper's claims (a)-(e) on the folder's crpo / pdo variants and sweeps")
 
 
 def run_report_command(args: argparse.Namespace) -> int:
@@ -143,4 +145,10 @@ def run_report_command(args: argparse.Namespace) -> int:
     print()
     folder = Path(args.folder)
     print(f"summaries: {folder / 'summary.json'}, {folder / 'summary.csv'}; figures: {', '.join(str(f) for f in figures)}")
+    if args.claims:
+        from safe_suite.bench.claims import claims_for_folder
+
+        print()
+        print("the paper's claims (Section 5, Appendix A) on these runs:")
+        print(claims_for_folder(folder))
     return 0

@@ -47,6 +47,7 @@ class RunData:
     returns: np.ndarray
     costs: np.ndarray  # (iterations, p)
     wall_time: float
+    config: dict[str, Any] = field(default_factory=dict)  # the run's config.json
 
     @property
     def algo(self) -> str:
@@ -114,6 +115,7 @@ def _read_run(path: Path) -> RunData | None:
         returns=np.array([float(r["return"]) for r in rows]),
         costs=np.array([[float(r[f"cost_{name}"]) for name in cost_names] for r in rows]).reshape(len(rows), -1),
         wall_time=float(rows[-1]["wall_time"]),
+        config=config,
     )
 
 
@@ -319,32 +321,51 @@ def _settings(variant: str) -> dict[str, str]:
     return settings
 
 
-def plot_figures(folder: Path, runs: Sequence[RunData]) -> list[Path]:
-    """Figure 1's layout per env (every variant), and one figure per swept setting (Figure 2's)."""
+def _sweep_order(label: str) -> tuple[int, float | str]:
+    """Sort key of a ``key=value`` label: numbers from the largest down, then text."""
+    value = label.partition("=")[2].removesuffix(" (default)")
+    try:
+        return (0, -float(value))
+    except ValueError:
+        return (1, value)
+
+
+def figure_curves(runs: Sequence[RunData]) -> dict[str, tuple[str, dict[str, list[RunData]]]]:
+    """What each figure draws: file name -> (title, {curve label: the runs of that curve}).
+
+    Per env, ``curves_<env>.png`` (Figure 1's layout) and one ``sweep_<env>_<algo>_<key>.png`` per
+    swept setting (Figure 2's). A sweep figure's curves are ordered by value, largest first; the
+    algorithm's unswept variant joins it as the default value (read from its config.json) when the
+    folder has it. Figure 1 draws every variant except those of a setting swept over two or more
+    values, which would crowd it.
+    """
     by_group: dict[tuple[str, str], list[RunData]] = defaultdict(list)
     for run in runs:
         by_group[(run.env_id, run.variant)].append(run)
-    written = []
+    figures: dict[str, tuple[str, dict[str, list[RunData]]]] = {}
     for env_id in dict.fromkeys(r.env_id for r in runs):
         curves = {variant: members for (env, variant), members in by_group.items() if env == env_id}
-        written.append(_plot_panels(folder / f"curves_{env_id}.png", f"{env_id}: mean ± std over seeds", curves))
         sweeps: dict[tuple[str, str], dict[str, list[RunData]]] = defaultdict(dict)
         for variant, members in curves.items():
             for key, value in _settings(variant).items():
                 sweeps[(members[0].algo, key)][f"{key}={value}"] = members
+        in_sweeps = {m[0].variant for swept in sweeps.values() if len(swept) > 1 for m in swept.values()}
+        figure_one = {v: m for v, m in curves.items() if v not in in_sweeps}
+        figures[f"curves_{env_id}.png"] = (f"{env_id}: mean ± std over seeds", figure_one or curves)
         for (algo, key), swept in sorted(sweeps.items()):
-            def numeric(label: str) -> tuple[int, float | str]:
-                value = label.partition("=")[2]
-                try:
-                    return (0, -float(value))
-                except ValueError:
-                    return (1, value)
+            default = curves.get(algo)
+            if default and key in default[0].config:
+                value = default[0].config[key]
+                if not any(_settings(m[0].variant)[key] == str(value) for m in swept.values()):
+                    swept[f"{key}={value} (default)"] = default
+            ordered = dict(sorted(swept.items(), key=lambda item: _sweep_order(item[0])))
+            figures[f"sweep_{env_id}_{algo}_{key}.png"] = (f"{env_id}: {algo.upper()} over {key}", ordered)
+    return figures
 
-            ordered = dict(sorted(swept.items(), key=lambda item: numeric(item[0])))
-            written.append(_plot_panels(
-                folder / f"sweep_{env_id}_{algo}_{key}.png", f"{env_id}: {algo.upper()} over {key}", ordered
-            ))
-    return written
+
+def plot_figures(folder: Path, runs: Sequence[RunData]) -> list[Path]:
+    """Draw every figure of :func:`figure_curves` into ``folder``; return their paths."""
+    return [_plot_panels(folder / name, title, curves) for name, (title, curves) in figure_curves(runs).items()]
 
 
 def build_report(folder: str | os.PathLike) -> tuple[str, list[GroupSummary], list[Path]]:

@@ -19,7 +19,7 @@ import time
 import traceback
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Iterable, Protocol, Sequence
+from typing import Any, Callable, Iterable, Optional, Protocol, Sequence
 
 from algos.config import ConfigError, TrainConfig, apply_overrides
 
@@ -163,9 +163,45 @@ class Executor(Protocol):
     def run_all(self, runs: Sequence[RunSpec], on_poll: Callable[[], None]) -> list[RunOutcome]: ...
 
 
+def _worker_loop(connection) -> None:
+    """A persistent worker: train each (config, folder) received, answer ("ok" | "failed", message).
+
+    The imports (torch, the trainers) are paid once per worker rather than once per run; every run
+    seeds its own generators, so the order of runs in a worker changes no number. ``None`` stops it.
+    """
+    import torch
+
+    while True:
+        task = connection.recv()
+        if task is None:
+            return
+        config_json, out_dir = task
+        config = TrainConfig.from_json_dict(config_json)
+        torch.set_num_threads(config.torch_threads)
+        try:
+            train_run(config, Path(out_dir))
+        except RunFailed as error:
+            connection.send(("failed", str(error)))
+        else:
+            connection.send(("ok", ""))
+
+
+@dataclass
+class _Worker:
+    process: multiprocessing.process.BaseProcess
+    connection: Any
+    run: Optional[RunSpec] = None
+    started: float = 0.0
+
+
 @dataclass
 class LocalExecutor:
-    """Each run in its own spawned process (one torch thread), at most ``jobs`` at a time."""
+    """``jobs`` spawned worker processes (one torch thread each), each training one run at a time.
+
+    Workers live for the whole bench, so torch is imported once per worker, not once per run (about
+    4.6 s of CPU each on this machine). A worker that dies (a crash, a kill) fails only its current
+    run; a fresh worker takes its place for the runs still pending.
+    """
 
     jobs: int = field(default_factory=lambda: os.cpu_count() or 1)
     poll_seconds: float = 0.5
@@ -173,34 +209,66 @@ class LocalExecutor:
     def run_all(self, runs: Sequence[RunSpec], on_poll: Callable[[], None]) -> list[RunOutcome]:
         context = multiprocessing.get_context("spawn")
         pending = list(runs)
-        active: list[tuple[RunSpec, multiprocessing.process.BaseProcess, float]] = []
+        workers: list[_Worker] = []
         outcomes: list[RunOutcome] = []
         last_poll = 0.0
-        while pending or active:
-            while pending and len(active) < self.jobs:
-                run = pending.pop(0)
-                process = context.Process(
-                    target=_worker_entry, args=(run.config.to_json_dict(), str(run.out_dir)), daemon=True
-                )
-                process.start()
-                active.append((run, process, time.perf_counter()))
-            time.sleep(self.poll_seconds / 5)
-            still_active = []
-            for run, process, started in active:
-                if process.is_alive():
-                    still_active.append((run, process, started))
-                    continue
-                process.join()
-                seconds = time.perf_counter() - started
-                if process.exitcode == 0 and is_finished(run):
-                    outcomes.append(RunOutcome(run, "finished", seconds=seconds))
-                else:
-                    error = read_error(run.out_dir) or f"worker exited with code {process.exitcode}"
-                    outcomes.append(RunOutcome(run, "failed", error, seconds))
-            active = still_active
-            if time.perf_counter() - last_poll >= self.poll_seconds:
-                on_poll()
-                last_poll = time.perf_counter()
+
+        def start_worker() -> _Worker:
+            ours, theirs = context.Pipe()
+            process = context.Process(target=_worker_loop, args=(theirs,), daemon=True)
+            process.start()
+            theirs.close()
+            return _Worker(process, ours)
+
+        try:
+            while pending or any(w.run is not None for w in workers):
+                while len(workers) < min(self.jobs, len(pending) + sum(w.run is not None for w in workers)):
+                    workers.append(start_worker())
+                for index, worker in enumerate(workers):
+                    if worker.run is None and pending and not worker.process.is_alive():
+                        worker.process.join()
+                        worker = workers[index] = start_worker()
+                    if worker.run is None and pending:
+                        worker.run, worker.started = pending.pop(0), time.perf_counter()
+                        worker.connection.send((worker.run.config.to_json_dict(), str(worker.run.out_dir)))
+                time.sleep(self.poll_seconds / 5)
+                for index, worker in enumerate(workers):
+                    if worker.run is None:
+                        continue
+                    run, seconds = worker.run, time.perf_counter() - worker.started
+                    if worker.connection.poll():
+                        try:
+                            status, message = worker.connection.recv()
+                        except (EOFError, OSError):  # it died (a dead pipe polls as readable)
+                            status, message = "died", ""
+                    elif not worker.process.is_alive():
+                        status, message = "died", ""
+                    else:
+                        continue
+                    if status == "ok" and is_finished(run):
+                        outcomes.append(RunOutcome(run, "finished", seconds=seconds))
+                    else:
+                        if status == "died":
+                            worker.process.join()
+                            message = read_error(run.out_dir) or f"worker exited with code {worker.process.exitcode}"
+                        outcomes.append(RunOutcome(run, "failed", message or read_error(run.out_dir), seconds))
+                    worker.run = None
+                    if status == "died":
+                        workers[index] = start_worker()
+                if time.perf_counter() - last_poll >= self.poll_seconds:
+                    on_poll()
+                    last_poll = time.perf_counter()
+        finally:
+            for worker in workers:
+                if worker.process.is_alive():
+                    try:
+                        worker.connection.send(None)
+                    except (BrokenPipeError, OSError):
+                        pass
+            for worker in workers:
+                worker.process.join(timeout=5)
+                if worker.process.is_alive():
+                    worker.process.kill()
         on_poll()
         return outcomes
 

@@ -1,0 +1,154 @@
+"""The paper's five experimental claims, checked on a bench folder's summaries.
+
+``safe-suite report DIR --claims`` prints, per env, what the numbers say about each claim of
+Section 5 and Appendix A of the CRPO paper, from the same summaries as the table (final = mean of
+the last 10 iterations; mean ± std over seeds):
+
+(a) CRPO's return is at least PDO's at feasibility;
+(b) CRPO's constraints track their limits closely (PDO over- or under-enforces them);
+(c) CRPO becomes feasible sooner than PDO;
+(d) CRPO is insensitive to its tolerance eta;
+(e) PDO is sensitive to its dual step size.
+
+Each line gives the numbers and a verdict computed by a fixed rule, stated in the line, so a
+reader can disagree with the rule and still use the numbers. A claim whose variants are missing
+from the folder is skipped. The variants read are ``crpo`` and ``pdo`` (the algorithms' defaults)
+and, for (d) and (e), ``crpo-eta=<v>`` and ``pdo-dual_lr=<v>`` with the default run as one point.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import statistics
+from typing import Optional, Sequence
+
+from safe_suite.bench.report import GroupSummary, Statistic
+
+SWEEPS = {"d": ("crpo", "eta"), "e": ("pdo", "dual_lr")}
+
+
+def _difference(a: Statistic, a_seeds: int, b: Statistic, b_seeds: int) -> tuple[float, float]:
+    """a.mean - b.mean and its standard error (independent seeds; population stds as stored)."""
+    error = math.sqrt(a.std**2 / max(a_seeds - 1, 1) + b.std**2 / max(b_seeds - 1, 1))
+    return a.mean - b.mean, error
+
+
+def limit_ratios(group: GroupSummary) -> dict[str, float]:
+    """Final J_i / d_i per cost (mean over seeds); NaN where a limit is 0."""
+    return {name: (stat.mean / group.cost_limits[name] if group.cost_limits[name] else float("nan"))
+            for name, stat in group.final_costs.items()}
+
+
+def tracking_error(group: GroupSummary) -> float:
+    """Mean over seeds and costs of |J_i / d_i - 1|: 0 when every final cost sits on its limit."""
+    errors = [abs(seed["final_costs"][name] / limit - 1.0)
+              for seed in group.per_seed for name, limit in group.cost_limits.items() if limit]
+    return statistics.fmean(errors) if errors else float("nan")
+
+
+def _ratios_text(group: GroupSummary) -> str:
+    return ", ".join(f"{name} {ratio:.2f}" for name, ratio in limit_ratios(group).items())
+
+
+def sweep_groups(groups: Sequence[GroupSummary], algo: str, key: str,
+                 default: Optional[float]) -> list[tuple[float, GroupSummary]]:
+    """(value, group) of every ``<algo>-<key>=<v>`` variant, plus the default variant at ``default``."""
+    points: dict[float, GroupSummary] = {}
+    pattern = re.compile(rf"^{re.escape(algo)}-{re.escape(key)}=([^-].*)$")
+    for group in groups:
+        match = pattern.match(group.variant)
+        if match:
+            try:
+                points[float(match.group(1))] = group
+            except ValueError:
+                continue
+        elif group.variant == algo and default is not None:
+            points.setdefault(float(default), group)
+    return sorted(points.items(), key=lambda item: -item[0])
+
+
+def sweep_spread(points: Sequence[tuple[float, GroupSummary]]) -> dict[str, float]:
+    """How far the final means move across a sweep, against the seed-to-seed spread.
+
+    ``return_range`` = max - min of the return means; ``seed_std`` = the mean over the points of
+    the return std over seeds; ``ratio`` = return_range / seed_std; ``feasible_min`` and
+    ``feasible_max`` = the extreme feasible fractions.
+    """
+    means = [g.final_return.mean for _, g in points]
+    seed_std = statistics.fmean(g.final_return.std for _, g in points)
+    spread = max(means) - min(means)
+    return {"return_range": spread, "seed_std": seed_std,
+            "ratio": spread / seed_std if seed_std > 0 else float("inf"),
+            "feasible_min": min(g.feasible_fraction for _, g in points),
+            "feasible_max": max(g.feasible_fraction for _, g in points)}
+
+
+def _steps_text(group: GroupSummary) -> str:
+    if group.seeds_kept_feasible == 0:
+        return f"never (0/{group.seeds})"
+    return f"{group.steps_to_feasible.mean:,.0f} steps ({group.seeds_kept_feasible}/{group.seeds} seeds)"
+
+
+def check_claims(groups: Sequence[GroupSummary], defaults: dict[str, dict[str, float]]) -> str:
+    """The claims' lines for every env of ``groups``; ``defaults[env][key]`` is the default run's
+    value of a swept key (eta, dual_lr), read from its config."""
+    lines = []
+    for env_id in dict.fromkeys(g.env_id for g in groups):
+        by_variant = {g.variant: g for g in groups if g.env_id == env_id}
+        crpo, pdo = by_variant.get("crpo"), by_variant.get("pdo")
+        lines.append(f"{env_id}:")
+        if crpo and pdo:
+            diff, error = _difference(crpo.final_return, crpo.seeds, pdo.final_return, pdo.seeds)
+            verdict = "holds" if diff >= -error else "does not hold"
+            lines.append(
+                f"  (a) return: CRPO {crpo.final_return.format()} (feasible {crpo.feasible_fraction:.0%}) vs PDO "
+                f"{pdo.final_return.format()} (feasible {pdo.feasible_fraction:.0%}); CRPO - PDO = {diff:+.1f} ± "
+                f"{error:.1f} (s.e.) -> {verdict} (rule: difference >= -1 s.e.)")
+            crpo_error, pdo_error = tracking_error(crpo), tracking_error(pdo)
+            verdict = "holds" if crpo_error <= pdo_error else "does not hold"
+            lines.append(
+                f"  (b) tracking: final J/d CRPO {_ratios_text(crpo)} vs PDO {_ratios_text(pdo)}; mean |J/d - 1| "
+                f"CRPO {crpo_error:.2f} vs PDO {pdo_error:.2f} -> {verdict} (rule: CRPO's is the smaller)")
+            sooner = (crpo.seeds_kept_feasible / crpo.seeds > pdo.seeds_kept_feasible / pdo.seeds
+                      or (crpo.seeds_kept_feasible / crpo.seeds == pdo.seeds_kept_feasible / pdo.seeds > 0
+                          and crpo.steps_to_feasible.mean <= pdo.steps_to_feasible.mean))
+            verdict = "holds" if sooner else "does not hold"
+            lines.append(
+                f"  (c) feasible and kept from: CRPO {_steps_text(crpo)} vs PDO {_steps_text(pdo)} -> {verdict} "
+                f"(rule: more seeds get there, or as many and sooner)")
+        for claim, (algo, key) in SWEEPS.items():
+            points = sweep_groups([g for g in groups if g.env_id == env_id], algo, key,
+                                  defaults.get(env_id, {}).get(key))
+            if len(points) < 2:
+                continue
+            spread = sweep_spread(points)
+            returns = ", ".join(f"{value:g}: {g.final_return.mean:.1f}" for value, g in points)
+            feasible = ", ".join(f"{g.feasible_fraction:.0%}" for _, g in points)
+            sensitive = spread["ratio"] > 2.0 or spread["feasible_max"] - spread["feasible_min"] >= 0.5
+            if claim == "d":
+                verdict = "does not hold" if sensitive else "holds"
+                what = f"CRPO over eta"
+            else:
+                verdict = "holds" if sensitive else "does not hold"
+                what = f"PDO over dual_lr"
+            lines.append(
+                f"  ({claim}) {what}: return {returns}; feasible {feasible}; range of means "
+                f"{spread['return_range']:.1f} = {spread['ratio']:.1f} x the seed std {spread['seed_std']:.1f} "
+                f"-> {verdict} (rule: sensitive when the range exceeds 2 seed stds or the feasible "
+                f"fraction moves by 50 points or more)")
+    return "\n".join(lines)
+
+
+def claims_for_folder(folder) -> str:
+    """:func:`check_claims` on a bench folder (the default runs' eta and dual_lr read from their configs)."""
+    from safe_suite.bench.report import load_bench, summarize
+
+    runs = load_bench(folder)
+    defaults: dict[str, dict[str, float]] = {}
+    for run in runs:
+        if run.variant in ("crpo", "pdo"):
+            for key in ("eta", "dual_lr"):
+                if isinstance(run.config.get(key), (int, float)):
+                    defaults.setdefault(run.env_id, {})[key] = float(run.config[key])
+    return check_claims(summarize(runs), defaults)
