@@ -173,8 +173,9 @@ def test_claims_on_synthetic_runs_match_hand_computed_numbers(tmp_path):
     text = claims_for_folder(tmp_path)
     # (a) 105 - 90 = 15, s.e. sqrt(5^2 / 1 + 0^2 / 1) = 5
     assert "CRPO - PDO = +15.0 ± 5.0 (s.e.) -> holds" in text
+    assert "feasible seeds only: CRPO 105.0 (2/2 seeds) vs PDO 90.0 (2/2 seeds)" in text
     assert "mean |J/d - 1| CRPO 0.00 vs PDO 0.50 -> holds" in text
-    assert "CRPO 1,000 steps (2/2 seeds) vs PDO 1,000 steps (2/2 seeds) -> holds" in text
+    assert "CRPO 1,000 steps (2/2 seeds) vs PDO 1,000 steps (2/2 seeds) -> a tie within noise" in text
     # (d) means 104 and 105: range 1, seed stds 0 and 5 -> 2.5, ratio 0.4
     assert "(d) CRPO over eta: return 2: 104.0, 0.5: 105.0; feasible 100%, 100%; range of means 1.0 = 0.4 x the seed std 2.5 -> holds" in text
     # (e) means 90 and 15: range 75, seed stds 0 and 5 -> 2.5, ratio 30

@@ -4,7 +4,7 @@
 Section 5 and Appendix A of the CRPO paper, from the same summaries as the table (final = mean of
 the last 10 iterations; mean ± std over seeds):
 
-(a) CRPO's return is at least PDO's at feasibility;
+(a) CRPO's return is at least PDO's at feasibility (all seeds, and the seeds that end feasible);
 (b) CRPO's constraints track their limits closely (PDO over- or under-enforces them);
 (c) CRPO becomes feasible sooner than PDO;
 (d) CRPO is insensitive to its tolerance eta;
@@ -45,6 +45,14 @@ def tracking_error(group: GroupSummary) -> float:
     errors = [abs(seed["final_costs"][name] / limit - 1.0)
               for seed in group.per_seed for name, limit in group.cost_limits.items() if limit]
     return statistics.fmean(errors) if errors else float("nan")
+
+
+def _feasible_return(group: GroupSummary) -> str:
+    """Mean final return of the seeds that end feasible, with their count."""
+    returns = [seed["final_return"] for seed in group.per_seed if seed["feasible"]]
+    if not returns:
+        return f"none feasible (0/{group.seeds})"
+    return f"{statistics.fmean(returns):.1f} ({len(returns)}/{group.seeds} seeds)"
 
 
 def _ratios_text(group: GroupSummary) -> str:
@@ -100,23 +108,33 @@ def check_claims(groups: Sequence[GroupSummary], defaults: dict[str, dict[str, f
         lines.append(f"{env_id}:")
         if crpo and pdo:
             diff, error = _difference(crpo.final_return, crpo.seeds, pdo.final_return, pdo.seeds)
-            verdict = "holds" if diff >= -error else "does not hold"
+            if diff > error:
+                verdict = "holds"
+            elif diff >= -error:
+                verdict = "a tie within noise"
+            else:
+                verdict = "does not hold"
             lines.append(
                 f"  (a) return: CRPO {crpo.final_return.format()} (feasible {crpo.feasible_fraction:.0%}) vs PDO "
                 f"{pdo.final_return.format()} (feasible {pdo.feasible_fraction:.0%}); CRPO - PDO = {diff:+.1f} ± "
-                f"{error:.1f} (s.e.) -> {verdict} (rule: difference >= -1 s.e.)")
+                f"{error:.1f} (s.e.) -> {verdict} (rule: holds above +1 s.e., fails below -1 s.e.); "
+                f"feasible seeds only: CRPO {_feasible_return(crpo)} vs PDO {_feasible_return(pdo)}")
             crpo_error, pdo_error = tracking_error(crpo), tracking_error(pdo)
             verdict = "holds" if crpo_error <= pdo_error else "does not hold"
             lines.append(
                 f"  (b) tracking: final J/d CRPO {_ratios_text(crpo)} vs PDO {_ratios_text(pdo)}; mean |J/d - 1| "
                 f"CRPO {crpo_error:.2f} vs PDO {pdo_error:.2f} -> {verdict} (rule: CRPO's is the smaller)")
-            sooner = (crpo.seeds_kept_feasible / crpo.seeds > pdo.seeds_kept_feasible / pdo.seeds
-                      or (crpo.seeds_kept_feasible / crpo.seeds == pdo.seeds_kept_feasible / pdo.seeds > 0
-                          and crpo.steps_to_feasible.mean <= pdo.steps_to_feasible.mean))
-            verdict = "holds" if sooner else "does not hold"
+            crpo_share = crpo.seeds_kept_feasible / crpo.seeds
+            pdo_share = pdo.seeds_kept_feasible / pdo.seeds
+            if crpo_share != pdo_share or crpo_share == 0:
+                verdict = "holds" if crpo_share > pdo_share else "does not hold"
+            else:
+                diff, error = _difference(crpo.steps_to_feasible, crpo.seeds_kept_feasible,
+                                          pdo.steps_to_feasible, pdo.seeds_kept_feasible)
+                verdict = "holds" if diff < -error else ("a tie within noise" if diff <= error else "does not hold")
             lines.append(
                 f"  (c) feasible and kept from: CRPO {_steps_text(crpo)} vs PDO {_steps_text(pdo)} -> {verdict} "
-                f"(rule: more seeds get there, or as many and sooner)")
+                f"(rule: more seeds get there; as many: sooner by more than 1 s.e.)")
         for claim, (algo, key) in SWEEPS.items():
             points = sweep_groups([g for g in groups if g.env_id == env_id], algo, key,
                                   defaults.get(env_id, {}).get(key))

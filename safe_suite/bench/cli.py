@@ -82,8 +82,10 @@ def run_bench_command(args: argparse.Namespace) -> int:
     bar = _progress_bar(planned, done, args.quiet)
     start = time.perf_counter()
 
+    seen_finished: set = set()
+
     def on_poll() -> None:
-        now_done, _, now_finished = bench_progress(runs)
+        now_done, _, now_finished = bench_progress(runs, seen_finished)
         if bar is not None:
             bar.set_postfix_str(f"runs {now_finished}/{len(runs)} done", refresh=False)
             bar.update(now_done - bar.n)

@@ -280,12 +280,23 @@ def run_bench(runs: Sequence[RunSpec], executor: Executor, on_poll: Callable[[],
     return [outcomes.get(run.label, RunOutcome(run, "skipped")) for run in runs]
 
 
-def bench_progress(runs: Iterable[RunSpec]) -> tuple[int, int, int]:
-    """(iterations done, iterations planned, runs finished), read from the run folders."""
+def bench_progress(runs: Iterable[RunSpec], finished_runs: Optional[set] = None) -> tuple[int, int, int]:
+    """(iterations done, iterations planned, runs finished), read from the run folders.
+
+    ``finished_runs``, a set kept between calls, remembers the runs already found finished, so that
+    a poll reads only the metrics of the runs still going.
+    """
     done = planned = finished = 0
     for run in runs:
+        planned += run.config.iterations
+        if finished_runs is not None and run.label in finished_runs:
+            done += run.config.iterations
+            finished += 1
+            continue
         rows = min(completed_iterations(run.out_dir), run.config.iterations)
         done += rows
-        planned += run.config.iterations
-        finished += rows >= run.config.iterations
+        if rows >= run.config.iterations:
+            finished += 1
+            if finished_runs is not None:
+                finished_runs.add(run.label)
     return done, planned, finished
