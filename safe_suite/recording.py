@@ -42,7 +42,6 @@ would cost about 200 times more.
 
 from __future__ import annotations
 
-import concurrent.futures
 import math
 import numbers
 import os
@@ -495,9 +494,8 @@ class EpisodeRecorder:
     :meth:`end_episode` at the end, and :meth:`close` when done. The buffer is sent when it holds
     ``flush_every_steps`` steps at the end of an episode (so that short episodes share the fixed
     cost of a send), on :meth:`flush`, and on :meth:`close`. Recording a step costs a few list
-    appends; poses, running totals and columns are computed per send, vectorised, on a sender
-    thread: the sends at episode ends overlap the episodes that follow, and ``flush()`` and
-    ``close()`` wait for them.
+    appends; poses, running totals and columns are computed per send, vectorised. (Sending from a
+    background thread was measured slower: the sender and the stepping thread contend for the GIL.)
     """
 
     def __init__(self, stream: rr.RecordingStream, scene: MujocoScene, cost_names: Sequence[str],
@@ -521,9 +519,6 @@ class EpisodeRecorder:
         self._open_length = 0
         self._open_return = 0.0
         self._open_costs = np.zeros(len(self.cost_names))
-        # One sender thread keeps the batches in order; rerun's encoding releases the GIL.
-        self._sender = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="rerun-send")
-        self._pending: list[concurrent.futures.Future] = []
         self._clear()
         if log_scene:
             scene.log_static(stream)
@@ -579,7 +574,7 @@ class EpisodeRecorder:
         episode_costs = np.array([total + sum(self._cost_values[first * num_costs + i::num_costs])
                                   for i, total in enumerate(episode_costs)], dtype=np.float64)
         if self.buffered_steps >= self.flush_every_steps:
-            self.flush(wait=False)
+            self.flush()
         return RecordedEpisode(length, episode_return, episode_costs, bool(terminated))
 
     def record_episode(self, qpos: np.ndarray, actions: np.ndarray, rewards: np.ndarray, costs: np.ndarray,
@@ -598,22 +593,11 @@ class EpisodeRecorder:
         self._cost_values.extend(np.asarray(costs, dtype=np.float64).reshape(-1).tolist())
         self.flush()
 
-    def flush(self, wait: bool = True) -> None:
-        """Send everything buffered: one ``send_columns`` per body and per series.
-
-        The buffer is taken at once; building and sending its columns (the body poses, the running
-        totals, rerun's encoding) happens on the recorder's sender thread, so that with
-        ``wait=False`` it overlaps the next steps. ``flush()`` returns once everything is sent.
-        """
+    def flush(self) -> None:
+        """Send everything buffered: one ``send_columns`` per body and per series."""
         batch = self._take_batch()
         if batch is not None:
-            self._pending.append(self._sender.submit(self._send_batch, batch))
-        if wait:
-            while self._pending:
-                self._pending.pop(0).result()  # re-raises a failed send here
-        else:
-            while self._pending and self._pending[0].done():
-                self._pending.pop(0).result()
+            self._send_batch(batch)
 
     def _take_batch(self) -> Optional["_Batch"]:
         """The buffer as arrays, with the totals of the episode open before it; clears the buffer
@@ -648,7 +632,7 @@ class EpisodeRecorder:
         return batch
 
     def _send_batch(self, batch: "_Batch") -> None:
-        """Build and send one batch's columns (runs on the sender thread)."""
+        """Build and send one batch's columns."""
         states, starts, num_steps = batch.states, batch.starts, len(batch.rewards)
         steps = batch.first_step + np.arange(len(states), dtype=np.int64)
         start_states = np.array([start[0] for start in starts], dtype=np.int64)
@@ -704,7 +688,6 @@ class EpisodeRecorder:
         """Send what is buffered, wait until it is written, and end the stream (a saved file gets
         its footer)."""
         self.flush()
-        self._sender.shutdown()
         self.stream.flush()
         self.stream.disconnect()
 

@@ -292,10 +292,10 @@ def test_running_episode_cost_continues_across_a_flush_inside_an_episode(tmp_pat
     np.testing.assert_array_equal(recording.rows["world/bodies/cart"]["step"], np.arange(9))
 
 
-def test_many_background_sends_record_the_same_rows_as_one_send(tmp_path):
+def test_many_sends_record_the_same_rows_as_one_send(tmp_path):
     env = gymnasium.make("SafeCartPole-v0")
     recordings = []
-    for flush_every_steps in (1, 10**9):  # a send after every episode, on the sender thread; or one
+    for flush_every_steps in (1, 10**9):  # a send after every episode, or one at the end
         path = tmp_path / f"every_{flush_every_steps}.rrd"
         recorder = env_recorder(open_recording(f"save:{path}"), env, flush_every_steps=flush_every_steps)
         record_episodes(env, recorder, 12, seed=3)

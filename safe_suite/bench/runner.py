@@ -138,17 +138,6 @@ def train_run(config: TrainConfig, out_dir: Path) -> None:
     error_path.unlink(missing_ok=True)
 
 
-def _worker_entry(config_json: dict, out_dir: str) -> None:
-    import torch
-
-    config = TrainConfig.from_json_dict(config_json)
-    torch.set_num_threads(config.torch_threads)
-    try:
-        train_run(config, Path(out_dir))
-    except RunFailed:
-        raise SystemExit(1) from None
-
-
 def read_error(run_dir: Path) -> str:
     """The first line of a failed run's ``error.txt``, or ''."""
     try:
