@@ -283,6 +283,7 @@ def _plot_panels(path: Path, title: str, curves: dict[str, list[RunData]]) -> Pa
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    import matplotlib.ticker
 
     first = next(iter(curves.values()))[0]
     panels = ["return", *first.cost_names]
@@ -294,17 +295,20 @@ def _plot_panels(path: Path, title: str, curves: dict[str, list[RunData]]) -> Pa
             color = colors[k % len(colors)]
             axis.plot(steps, mean[:, p], color=color, lw=1.5, label=f"{label} ({len(members)} seeds)")
             axis.fill_between(steps, mean[:, p] - std[:, p], mean[:, p] + std[:, p], color=color, alpha=0.2, lw=0)
+    thousands = matplotlib.ticker.FuncFormatter(lambda x, _: f"{x / 1e3:g}k" if x else "0")
     for p, axis in enumerate(axes[0]):
         if p > 0:
             axis.axhline(first.cost_limits[p - 1], color="black", ls="--", lw=1, label="limit")
         axis.set_title(panels[p] if p == 0 else f"cost: {panels[p]}")
         axis.set_xlabel("env steps")
+        axis.xaxis.set_major_formatter(thousands)
         axis.grid(alpha=0.3)
-    axes[0][0].legend(fontsize=7, loc="best")
-    if len(panels) > 1:
-        axes[0][1].legend(fontsize=7, loc="best")
+    # One legend for every panel, below them: the curves, then the limit line.
+    handles, labels = axes[0][-1].get_legend_handles_labels()
+    figure.legend(handles, labels, loc="lower center", ncol=min(len(labels), 5), fontsize=8, frameon=False)
     figure.suptitle(title, fontsize=10)
-    figure.tight_layout()
+    rows = math.ceil(len(labels) / 5)
+    figure.tight_layout(rect=(0, 0.07 * rows + 0.02, 1, 1))
     tmp = path.with_name(path.name + ".tmp.png")
     figure.savefig(tmp, dpi=80)
     plt.close(figure)
