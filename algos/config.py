@@ -87,7 +87,7 @@ class TrainConfig:
     cg_iterations: int = 10
     """Conjugate gradient iterations solving F x = g."""
     fvp_subsample: int = 5
-    """Fisher-vector products on every k-th sample of the batch (as OpenAI Baselines' TRPO; 1 = all samples, as Spinning Up); the gradient and the line search use the whole batch. 5 makes CartPole runs 1.35x and Acrobot runs 1.6x faster (docs/results.md)."""
+    """Fisher-vector products on every k-th sample of the batch (as OpenAI Baselines' TRPO; 1 = all samples, as Spinning Up); the gradient and the line search use the whole batch. 5 made `train --iterations 10` 1.35x faster on CartPole and 1.57x on Acrobot (docs/trainers.md)."""
     cg_damping: float = 0.1
     """Damping added to the Fisher-vector product (F + damping I) for CG."""
     line_search_steps: int = 10

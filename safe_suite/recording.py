@@ -473,20 +473,6 @@ class RecordedEpisode(NamedTuple):
     terminated: bool
 
 
-class _Batch(NamedTuple):
-    """One send's worth of an EpisodeRecorder's buffer."""
-
-    states: np.ndarray  # (S, nq), reset states included
-    first_step: int  # the step (tick) of states[0]
-    starts: list  # (state index, step index, number) per episode begun in the batch
-    actions: list
-    rewards: np.ndarray  # (T,)
-    costs: np.ndarray  # (T, p)
-    open_number: int  # the episode open before the batch: its number and totals so far
-    open_return: float
-    open_costs: np.ndarray
-
-
 class EpisodeRecorder:
     """Buffers episodes (states, actions, rewards, costs) and sends them as columns.
 
@@ -595,31 +581,60 @@ class EpisodeRecorder:
 
     def flush(self) -> None:
         """Send everything buffered: one ``send_columns`` per body and per series."""
-        batch = self._take_batch()
-        if batch is not None:
-            self._send_batch(batch)
-
-    def _take_batch(self) -> Optional["_Batch"]:
-        """The buffer as arrays, with the totals of the episode open before it; clears the buffer
-        and carries the still open episode's totals over to the next batch."""
         if not self._state_values:
-            return None
+            return
         num_costs = len(self.cost_names)
         states = np.asarray(self._state_values, dtype=np.float64).reshape(-1, self._nq)
-        num_steps = len(self._rewards)
-        rewards = np.asarray(self._rewards, dtype=np.float64)
-        costs = np.asarray(self._cost_values, dtype=np.float64).reshape(num_steps, num_costs)
-        batch = _Batch(states, self._next_step, list(self._starts), list(self._actions), rewards, costs,
-                       self._open_number, self._open_return, self._open_costs.copy())
+        steps = self._next_step + np.arange(len(states), dtype=np.int64)
         self._next_step += len(states)
+        start_states = np.array([start[0] for start in self._starts], dtype=np.int64)
+        start_numbers = np.array([start[2] for start in self._starts], dtype=np.int64)
+        # Episode number of every state: the open episode's up to the first start, then each start's.
+        segment_lengths = np.diff(np.concatenate([[0], start_states, [len(states)]]))
+        numbers = np.repeat(np.concatenate([[self._open_number], start_numbers]), segment_lengths)
+        is_reset = np.zeros(len(states), dtype=bool)
+        is_reset[start_states] = True
+
+        state_indexes = self._indexes(steps, numbers)
+        positions, quaternions = self.scene.body_poses(states)
+        for body in range(1, self.scene.model.nbody):
+            self.stream.send_columns(
+                self.scene.body_paths[body], indexes=state_indexes,
+                columns=rr.Transform3D.columns(translation=positions[:, body], quaternion=quaternions[:, body]))
+        if self._starts:  # one text row per episode, at its reset state
+            label = self.episode_timeline or "episode"
+            self.stream.send_columns(
+                "episode/start", indexes=self._indexes(steps[start_states], start_numbers),
+                columns=rr.TextLog.columns(text=[f"{label} {number}" for number in start_numbers.tolist()]))
+
+        num_steps = len(self._rewards)
         if num_steps:
-            begun_here = [start[1] for start in self._starts if start[1] < num_steps]
-            if begun_here:
-                self._open_return = float(rewards[begun_here[-1]:].sum())
-                self._open_costs = costs[begun_here[-1]:].sum(axis=0)
-            else:
-                self._open_return += float(rewards.sum())
-                self._open_costs = self._open_costs + costs.sum(axis=0)
+            after_step = ~is_reset
+            step_indexes = self._indexes(steps[after_step], numbers[after_step])
+            starts_episode = np.zeros(num_steps, dtype=bool)
+            starts_episode[[start[1] for start in self._starts if start[1] < num_steps]] = True
+            rewards = np.asarray(self._rewards, dtype=np.float64)
+            costs = np.asarray(self._cost_values, dtype=np.float64).reshape(num_steps, num_costs)
+            returns = _running_sums(rewards[:, None], starts_episode, np.array([self._open_return]))[:, 0]
+            totals = _running_sums(costs, starts_episode, self._open_costs)
+            actions = _action_rows(self._actions)
+            send = self.stream.send_columns
+            send("episode/action", indexes=step_indexes, columns=rr.Scalars.columns(scalars=actions))
+            send("episode/reward", indexes=step_indexes, columns=rr.Scalars.columns(scalars=rewards))
+            send("episode/return", indexes=step_indexes, columns=rr.Scalars.columns(scalars=returns))
+            # A limit is a constant line: its value at each episode's first and last step draws it.
+            ends_episode = np.roll(starts_episode, -1)
+            ends_episode[-1] = True
+            limit_rows = starts_episode | ends_episode
+            limit_rows[0] = True
+            limit_indexes = self._indexes(steps[after_step][limit_rows], numbers[after_step][limit_rows])
+            for i, path in enumerate(self._cost_paths):
+                send(f"episode/cost/{path}", indexes=step_indexes, columns=rr.Scalars.columns(scalars=costs[:, i]))
+                send(f"episode/cost_total/{path}", indexes=step_indexes,
+                     columns=rr.Scalars.columns(scalars=totals[:, i]))
+                send(f"episode/cost_limit/{path}", indexes=limit_indexes,
+                     columns=rr.Scalars.columns(scalars=np.full(int(limit_rows.sum()), self.cost_limits[i])))
+            self._open_return, self._open_costs = float(returns[-1]), totals[-1].copy()
         if self._starts:
             last_start_step = self._starts[-1][1]
             self._open_number = self._starts[-1][2]
@@ -629,52 +644,6 @@ class EpisodeRecorder:
         else:
             self._open_length += num_steps
         self._clear()
-        return batch
-
-    def _send_batch(self, batch: "_Batch") -> None:
-        """Build and send one batch's columns."""
-        states, starts, num_steps = batch.states, batch.starts, len(batch.rewards)
-        steps = batch.first_step + np.arange(len(states), dtype=np.int64)
-        start_states = np.array([start[0] for start in starts], dtype=np.int64)
-        start_numbers = np.array([start[2] for start in starts], dtype=np.int64)
-        # Episode number of every state: the open episode's up to the first start, then each start's.
-        segment_lengths = np.diff(np.concatenate([[0], start_states, [len(states)]]))
-        numbers = np.repeat(np.concatenate([[batch.open_number], start_numbers]), segment_lengths)
-        is_reset = np.zeros(len(states), dtype=bool)
-        is_reset[start_states] = True
-
-        send = self.stream.send_columns
-        state_indexes = self._indexes(steps, numbers)
-        positions, quaternions = self.scene.body_poses(states)
-        for body in range(1, self.scene.model.nbody):
-            send(self.scene.body_paths[body], indexes=state_indexes,
-                 columns=rr.Transform3D.columns(translation=positions[:, body], quaternion=quaternions[:, body]))
-        if starts:  # one text row per episode, at its reset state
-            label = self.episode_timeline or "episode"
-            send("episode/start", indexes=self._indexes(steps[start_states], start_numbers),
-                 columns=rr.TextLog.columns(text=[f"{label} {number}" for number in start_numbers.tolist()]))
-        if not num_steps:
-            return
-        after_step = ~is_reset
-        step_indexes = self._indexes(steps[after_step], numbers[after_step])
-        starts_episode = np.zeros(num_steps, dtype=bool)
-        starts_episode[[start[1] for start in starts if start[1] < num_steps]] = True
-        returns = _running_sums(batch.rewards[:, None], starts_episode, np.array([batch.open_return]))[:, 0]
-        totals = _running_sums(batch.costs, starts_episode, batch.open_costs)
-        send("episode/action", indexes=step_indexes, columns=rr.Scalars.columns(scalars=_action_rows(batch.actions)))
-        send("episode/reward", indexes=step_indexes, columns=rr.Scalars.columns(scalars=batch.rewards))
-        send("episode/return", indexes=step_indexes, columns=rr.Scalars.columns(scalars=returns))
-        # A limit is a constant line: its value at each episode's first and last step draws it.
-        ends_episode = np.roll(starts_episode, -1)
-        ends_episode[-1] = True
-        limit_rows = starts_episode | ends_episode
-        limit_rows[0] = True
-        limit_indexes = self._indexes(steps[after_step][limit_rows], numbers[after_step][limit_rows])
-        for i, path in enumerate(self._cost_paths):
-            send(f"episode/cost/{path}", indexes=step_indexes, columns=rr.Scalars.columns(scalars=batch.costs[:, i]))
-            send(f"episode/cost_total/{path}", indexes=step_indexes, columns=rr.Scalars.columns(scalars=totals[:, i]))
-            send(f"episode/cost_limit/{path}", indexes=limit_indexes,
-                 columns=rr.Scalars.columns(scalars=np.full(int(limit_rows.sum()), self.cost_limits[i])))
 
     def _indexes(self, steps: np.ndarray, episode_numbers: np.ndarray) -> list[rr.TimeColumn]:
         # Whole nanoseconds, rounded: steps * 0.02 s in floating point would give 4.099999999 s.

@@ -146,10 +146,10 @@ def check_claims(groups: Sequence[GroupSummary], defaults: dict[str, dict[str, f
             sensitive = spread["ratio"] > 2.0 or spread["feasible_max"] - spread["feasible_min"] >= 0.5
             if claim == "d":
                 verdict = "does not hold" if sensitive else "holds"
-                what = f"CRPO over eta"
+                what = "CRPO over eta"
             else:
                 verdict = "holds" if sensitive else "does not hold"
-                what = f"PDO over dual_lr"
+                what = "PDO over dual_lr"
             lines.append(
                 f"  ({claim}) {what}: return {returns}; feasible {feasible}; range of means "
                 f"{spread['return_range']:.1f} = {spread['ratio']:.1f} x the seed std {spread['seed_std']:.1f} "

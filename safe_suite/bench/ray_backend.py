@@ -57,10 +57,7 @@ def _write_files(folder: Path, files: dict[str, bytes]) -> None:
 def _train_task(config_json: dict, out_dir: str, token_path: str, token: str,
                 files: dict[str, bytes] | None) -> dict[str, bytes] | None:
     """Body of one Ray task: train a run; return its files when the bench folder is not shared."""
-    import torch
-
-    config = TrainConfig.from_json_dict(config_json)
-    torch.set_num_threads(config.torch_threads)
+    config = TrainConfig.from_json_dict(config_json)  # train() sets torch's threads from it
     try:
         shared = Path(token_path).read_text() == token
     except OSError:

@@ -158,17 +158,13 @@ def _worker_loop(connection) -> None:
     The imports (torch, the trainers) are paid once per worker rather than once per run; every run
     seeds its own generators, so the order of runs in a worker changes no number. ``None`` stops it.
     """
-    import torch
-
     while True:
         task = connection.recv()
         if task is None:
             return
         config_json, out_dir = task
-        config = TrainConfig.from_json_dict(config_json)
-        torch.set_num_threads(config.torch_threads)
         try:
-            train_run(config, Path(out_dir))
+            train_run(TrainConfig.from_json_dict(config_json), Path(out_dir))  # train() sets torch's threads
         except RunFailed as error:
             connection.send(("failed", str(error)))
         else:
