@@ -19,11 +19,9 @@ Entity paths (``<name>`` is the MJCF name, ``geom_<id>`` when unnamed)::
     world/bodies/<body>/sites/<site>        its sites (e.g. pole_tip, tip)
     episode/start                           "episode <n>" at each episode's reset state
     episode/action                          the action of each step (one series per action dimension)
-    episode/reward, episode/return          the step's reward and the running episode return
-    episode/cost/<name>                     each cost of the step (``info["costs"]``)
-    episode/cost_total/<name>               the running (undiscounted) episode cost
-    episode/cost_limit/<name>               the limit d_i, a constant line (a row at each episode's
-                                            first and last step)
+    episode/reward                          two series per step: the reward and the running return
+    episode/cost/<name>                     three series per step: the step's cost (``info["costs"]``),
+                                            the running (undiscounted) episode cost and the limit d_i
     training/return                         per iteration (``metrics.csv``'s ``return``)
     training/cost/<name>, training/cost_limit/<name>
     training/crpo_target                    CRPO's step target: "reward" or the constraint's name
@@ -37,7 +35,9 @@ iterations, and a training replay's rows carry its iteration too. ``episode/star
 text row per episode at its reset state ("episode 3", "iteration 20").
 
 Episodes are buffered and sent with one ``send_columns`` call per entity: a ``log`` call per step
-would cost about 200 times more.
+would cost about 200 times more. Series drawn in one view share an entity (a row of two or three
+values): rerun's cost is per row and entity, hardly per value, and it is most of a recorded step's
+cost (``safe-suite perf`` measures it).
 """
 
 from __future__ import annotations
@@ -70,8 +70,14 @@ DEFAULT_FLUSH_EVERY_STEPS = 20_000
 ZONE_PREFIX = "zone"
 ZONE_RGBA = (230, 30, 30, 120)  # translucent red
 LIMIT_RGBA = (230, 30, 30, 255)
+COST_RGBA = (150, 150, 150, 255)  # a step's cost: grey
+EPISODE_COST_RGBA = (40, 110, 220, 255)  # the running episode cost: blue
 SITE_MIN_RADIUS = 0.01  # m
 
+_SCALARS = rr.Scalars.descriptor_scalars()
+_TRANSLATION = rr.Transform3D.descriptor_translation()
+_QUATERNION = rr.Transform3D.descriptor_quaternion()
+_TEXT = rr.TextLog.descriptor_text()
 _ENTITY_NAME = re.compile(r"[^A-Za-z0-9_\-]")
 
 
@@ -351,9 +357,8 @@ class MujocoScene:
         states = np.asarray(qpos, dtype=np.float64).reshape(-1, self.model.nq)
         if self.model.nmocap:
             positions, quaternions = self.body_poses_by_mj_kinematics(states)
-        else:
-            positions, quaternions = _vectorised_kinematics(self.model, states)
-        return positions, _xyzw(quaternions)
+            return positions, _xyzw(quaternions)
+        return _vectorised_kinematics(self.model, states)
 
     def body_poses_by_mj_kinematics(self, states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Positions (S, nbody, 3) and MuJoCo (w, x, y, z) quaternions by ``mj_kinematics``, state by state."""
@@ -368,77 +373,124 @@ class MujocoScene:
         return positions, quaternions
 
 
-def _quaternion_product(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamilton products of (w, x, y, z) quaternions, broadcast over leading axes."""
-    aw, ax, ay, az = np.moveaxis(a, -1, 0)
-    bw, bx, by, bz = np.moveaxis(b, -1, 0)
-    return np.stack([aw * bw - ax * bx - ay * by - az * bz,
-                     aw * bx + ax * bw + ay * bz - az * by,
-                     aw * by - ax * bz + ay * bw + az * bx,
-                     aw * bz + ax * by - ay * bx + az * bw], axis=-1)
+Component = Any
+"""One coordinate of a pose over S states: a Python float while it is the same in every state
+(world, fixed offsets, axes), else an (S,) array. Arithmetic on floats folds constants, and
+products with 0 or 1 are skipped, so a fixed part of the chain or a zero axis component costs no
+array operation."""
 
 
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Cross products over the last axis (np.cross's own overhead dominates for small batches)."""
-    ax, ay, az = np.moveaxis(a, -1, 0)
-    bx, by, bz = np.moveaxis(b, -1, 0)
-    return np.stack([ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx], axis=-1)
+def _product(a: Component, b: Component) -> Component:
+    if a.__class__ is float:
+        if a == 0.0 or a == 1.0:
+            return 0.0 if a == 0.0 else b
+    if b.__class__ is float:
+        if b == 0.0 or b == 1.0:
+            return 0.0 if b == 0.0 else a
+    return a * b
 
 
-def _rotate_by(quaternion: np.ndarray, vector: np.ndarray) -> np.ndarray:
-    """``vector`` (..., 3) rotated by unit (w, x, y, z) ``quaternion`` (..., 4): v + w t + u x t, t = 2 u x v."""
-    axis = quaternion[..., 1:]
-    twice_cross = 2.0 * _cross(axis, vector)
-    return vector + quaternion[..., :1] * twice_cross + _cross(axis, twice_cross)
+def _signed_sum(*terms: tuple[float, Component, Component]) -> Component:
+    """The sum of sign * a * b over ``terms``, skipping zero products."""
+    total: Component = 0.0
+    for sign, a, b in terms:
+        product = _product(a, b)
+        if product.__class__ is float and product == 0.0:
+            continue
+        if total.__class__ is float and total == 0.0:
+            total = product if sign > 0 else -product
+        else:
+            total = total + product if sign > 0 else total - product
+    return total
 
 
-def _normalized(quaternion: np.ndarray) -> np.ndarray:
-    return quaternion / np.linalg.norm(quaternion, axis=-1, keepdims=True)
+def _quaternion_product(a: Sequence[Component], b: Sequence[Component]) -> list[Component]:
+    """The Hamilton product of (w, x, y, z) quaternions."""
+    aw, ax, ay, az = a
+    bw, bx, by, bz = b
+    return [_signed_sum((1, aw, bw), (-1, ax, bx), (-1, ay, by), (-1, az, bz)),
+            _signed_sum((1, aw, bx), (1, ax, bw), (1, ay, bz), (-1, az, by)),
+            _signed_sum((1, aw, by), (-1, ax, bz), (1, ay, bw), (1, az, bx)),
+            _signed_sum((1, aw, bz), (1, ax, by), (-1, ay, bx), (1, az, bw))]
+
+
+def _cross(a: Sequence[Component], b: Sequence[Component]) -> list[Component]:
+    ax, ay, az = a
+    bx, by, bz = b
+    return [_signed_sum((1, ay, bz), (-1, az, by)), _signed_sum((1, az, bx), (-1, ax, bz)),
+            _signed_sum((1, ax, by), (-1, ay, bx))]
+
+
+def _rotate_by(quaternion: Sequence[Component], vector: Sequence[Component]) -> list[Component]:
+    """``vector`` rotated by the unit (w, x, y, z) ``quaternion``: v + w t + u x t, t = 2 u x v."""
+    axis = quaternion[1:]
+    twice_cross = [_product(2.0, c) for c in _cross(axis, vector)]
+    return [_signed_sum((1, v, 1.0), (1, quaternion[0], t), (1, c, 1.0))
+            for v, t, c in zip(vector, twice_cross, _cross(axis, twice_cross))]
+
+
+def _added(a: Sequence[Component], b: Sequence[Component], sign: float = 1.0) -> list[Component]:
+    return [_signed_sum((1, x, 1.0), (sign, y, 1.0)) for x, y in zip(a, b)]
+
+
+def _normalized(quaternion: Sequence[Component]) -> list[Component]:
+    norm = np.sqrt(_signed_sum(*[(1, c, c) for c in quaternion]))
+    return [c if c.__class__ is float and c == 0.0 else c / norm for c in quaternion]
 
 
 def _vectorised_kinematics(model: mujoco.MjModel, states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Body poses as ``mj_kinematics`` computes them (engine_core_smooth.c), for S states at once.
+    """Body poses as ``mj_kinematics`` computes them (engine_core_smooth.c), for S states at once:
+    positions (S, nbody, 3) and quaternions (S, nbody, 4) in rerun's (x, y, z, w) order, laid out
+    body by body (``positions[:, body]`` is contiguous, as rerun takes it).
 
     Each body starts at its parent's pose composed with its own offset (body_pos, body_quat); its
     joints then act in order: a free joint sets the pose from qpos; a slide moves along its axis by
     qpos - qpos0; a hinge (axis-angle by qpos - qpos0) or a ball (the qpos quaternion) rotates the
-    body about the joint's anchor. A pose that no joint has moved yet stays one (1, ...) row, so
-    fixed parts of the chain cost nothing per state.
+    body about the joint's anchor. Coordinates are :data:`Component` s, so only what a joint moves
+    costs array operations (CartPole's cart: one coordinate).
     """
     joint = mujoco.mjtJoint
-    body_positions: list[np.ndarray] = [np.zeros((1, 3))]
-    body_quaternions: list[np.ndarray] = [np.array([[1.0, 0.0, 0.0, 0.0]])]
+    columns = [states[:, i] for i in range(model.nq)]
+    qpos0 = model.qpos0.tolist()
+    body_positions: list[list[Component]] = [[0.0, 0.0, 0.0]]
+    body_quaternions: list[list[Component]] = [[1.0, 0.0, 0.0, 0.0]]
     for body in range(1, model.nbody):
         parent = model.body_parentid[body]
         first_joint, joint_count = model.body_jntadr[body], model.body_jntnum[body]
         if joint_count == 1 and model.jnt_type[first_joint] == joint.mjJNT_FREE:
             address = model.jnt_qposadr[first_joint]
-            body_positions.append(states[:, address:address + 3])
-            body_quaternions.append(_normalized(states[:, address + 3:address + 7]))
+            body_positions.append(columns[address:address + 3])
+            body_quaternions.append(_normalized(columns[address + 3:address + 7]))
             continue
-        position = body_positions[parent] + _rotate_by(body_quaternions[parent], model.body_pos[body])
-        quaternion = _quaternion_product(body_quaternions[parent], model.body_quat[body])
+        position = _added(body_positions[parent], _rotate_by(body_quaternions[parent], model.body_pos[body].tolist()))
+        quaternion = _quaternion_product(body_quaternions[parent], model.body_quat[body].tolist())
         for joint_id in range(first_joint, first_joint + max(joint_count, 0)):
             kind, address = model.jnt_type[joint_id], model.jnt_qposadr[joint_id]
             if kind == joint.mjJNT_SLIDE:
-                axis = _rotate_by(quaternion, model.jnt_axis[joint_id])
-                position = position + axis * (states[:, address] - model.qpos0[address])[:, None]
+                axis = _rotate_by(quaternion, model.jnt_axis[joint_id].tolist())
+                displacement = columns[address] - qpos0[address]
+                position = [_signed_sum((1, p, 1.0), (1, a, displacement)) for p, a in zip(position, axis)]
                 continue
-            anchor = position + _rotate_by(quaternion, model.jnt_pos[joint_id])
+            joint_position = model.jnt_pos[joint_id].tolist()
+            anchor = _added(position, _rotate_by(quaternion, joint_position))
             if kind == joint.mjJNT_HINGE:
-                half_angle = 0.5 * (states[:, address] - model.qpos0[address])
-                local = np.concatenate([np.cos(half_angle)[:, None],
-                                        np.sin(half_angle)[:, None] * model.jnt_axis[joint_id]], axis=1)
+                half_angle = 0.5 * (columns[address] - qpos0[address])
+                sine = np.sin(half_angle)
+                local = [np.cos(half_angle)] + [_product(sine, a) for a in model.jnt_axis[joint_id].tolist()]
             else:  # mjJNT_BALL (a free joint is only ever a body's single joint)
-                local = _normalized(states[:, address:address + 4])
+                local = _normalized(columns[address:address + 4])
             quaternion = _quaternion_product(quaternion, local)
-            position = anchor - _rotate_by(quaternion, model.jnt_pos[joint_id])  # rotate about the anchor
+            position = _added(anchor, _rotate_by(quaternion, joint_position), -1.0)  # rotate about the anchor
         body_positions.append(position)
         body_quaternions.append(_normalized(quaternion))
-    count = len(states)
-    positions = np.stack([np.broadcast_to(p, (count, 3)) for p in body_positions], axis=1)
-    quaternions = np.stack([np.broadcast_to(q, (count, 4)) for q in body_quaternions], axis=1)
-    return positions, quaternions
+    positions = np.empty((model.nbody, len(states), 3))
+    quaternions = np.empty((model.nbody, len(states), 4))
+    for body, (position, (w, x, y, z)) in enumerate(zip(body_positions, body_quaternions)):
+        for k, component in enumerate(position):
+            positions[body, :, k] = component
+        for k, component in enumerate((x, y, z, w)):
+            quaternions[body, :, k] = component
+    return positions.transpose(1, 0, 2), quaternions.transpose(1, 0, 2)
 
 
 def qpos_from_observations(env: gymnasium.Env, observations: np.ndarray) -> np.ndarray:
@@ -498,6 +550,7 @@ class EpisodeRecorder:
         self.episode_timeline = episode_timeline
         self.flush_every_steps = int(flush_every_steps)
         self._cost_paths = [_entity_name(name, f"cost_{i}") for i, name in enumerate(self.cost_names)]
+        self._num_costs = len(self.cost_names)
         self._nq = scene.model.nq
         self._next_step = 0  # the step (tick) of the next state sent
         # The episode open at the last send continues into the next one from these totals.
@@ -505,27 +558,29 @@ class EpisodeRecorder:
         self._open_length = 0
         self._open_return = 0.0
         self._open_costs = np.zeros(len(self.cost_names))
+        self._finished: list[RecordedEpisode] = []
         self._clear()
         if log_scene:
             scene.log_static(stream)
         self._log_styles()
 
     def _clear(self) -> None:
-        # Flat lists of floats: appending is cheapest per step, and they convert to arrays fastest.
+        # Flat lists of floats: appending is cheapest per step (array.array's frombytes, with the
+        # dtype check it needs, measured slower in the stepping loop), and they convert fast.
         self._state_values: list[float] = []  # qpos of every state, reset states included
         self._starts: list[tuple[int, int, int]] = []  # (state index, step index, number) per episode begun
+        self._ends: list[tuple[int, int, bool]] = []  # (step index, index into _starts or -1, terminated)
         self._actions: list[Any] = []
         self._rewards: list[float] = []
         self._cost_values: list[float] = []
 
     def _log_styles(self) -> None:
         log = self.stream.log
-        log("episode/reward", rr.SeriesLines(names="reward"), static=True)
-        log("episode/return", rr.SeriesLines(names="return (running)"), static=True)
+        log("episode/reward", rr.SeriesLines(names=["reward", "return (running)"]), static=True)
         for name, path in zip(self.cost_names, self._cost_paths):
-            log(f"episode/cost/{path}", rr.SeriesPoints(names=f"{name} cost", marker_sizes=2.0), static=True)
-            log(f"episode/cost_total/{path}", rr.SeriesLines(names=f"{name} episode cost", widths=2.0), static=True)
-            log(f"episode/cost_limit/{path}", rr.SeriesLines(names=f"{name} limit", colors=LIMIT_RGBA), static=True)
+            log(f"episode/cost/{path}", rr.SeriesLines(names=[f"{name} cost", f"{name} episode cost", f"{name} limit"],
+                                                       colors=[COST_RGBA, EPISODE_COST_RGBA, LIMIT_RGBA],
+                                                       widths=[1.0, 2.0, 1.0]), static=True)
 
     @property
     def buffered_steps(self) -> int:
@@ -544,24 +599,22 @@ class EpisodeRecorder:
         self._rewards.append(reward)
         self._cost_values.extend(costs.tolist())
 
-    def end_episode(self, terminated: bool = False) -> RecordedEpisode:
-        """Close the episode and return its totals; sends the buffer once it holds
-        ``flush_every_steps`` steps."""
-        if self._starts:
-            first = self._starts[-1][1]
-            length, episode_return, episode_costs = 0, 0.0, [0.0] * len(self.cost_names)
-        else:  # begun before the last send
-            first = 0
-            length, episode_return, episode_costs = self._open_length, self._open_return, self._open_costs.tolist()
-        length += len(self._rewards) - first
-        episode_return += sum(self._rewards[first:])
-        # Plain Python sums: for a short episode numpy's call overhead would cost more than the sums.
-        num_costs = len(self.cost_names)
-        episode_costs = np.array([total + sum(self._cost_values[first * num_costs + i::num_costs])
-                                  for i, total in enumerate(episode_costs)], dtype=np.float64)
-        if self.buffered_steps >= self.flush_every_steps:
+    def end_episode(self, terminated: bool = False) -> None:
+        """Close the episode; sends the buffer once it holds ``flush_every_steps`` steps.
+
+        Its totals are summed at the send, with the running sums the recording shows, for all
+        episodes at once (a Python sum per episode cost more than the send); :meth:`take_finished`
+        returns them.
+        """
+        self._ends.append((len(self._rewards), len(self._starts) - 1, bool(terminated)))
+        if len(self._rewards) >= self.flush_every_steps:
             self.flush()
-        return RecordedEpisode(length, episode_return, episode_costs, bool(terminated))
+
+    def take_finished(self) -> list[RecordedEpisode]:
+        """Sends the buffer and returns the totals of the episodes ended since the last call, in order."""
+        self.flush()
+        finished, self._finished = self._finished, []
+        return finished
 
     def record_episode(self, qpos: np.ndarray, actions: np.ndarray, rewards: np.ndarray, costs: np.ndarray,
                        number: int) -> None:
@@ -579,12 +632,38 @@ class EpisodeRecorder:
         self._cost_values.extend(np.asarray(costs, dtype=np.float64).reshape(-1).tolist())
         self.flush()
 
+    def _episode_totals(self, running: np.ndarray) -> list[RecordedEpisode]:
+        """The episodes ended in the buffer: their lengths, and their return and costs read off
+        ``running`` (the buffer's running return and costs, (T, 1 + p), the first rows continuing
+        the episode open at the last send)."""
+        ends = np.array(self._ends, dtype=np.int64).reshape(-1, 3)
+        end_steps, start_indexes = ends[:, 0], ends[:, 1]
+        begun_here = start_indexes >= 0
+        # An episode open at the last send "starts" at step 0 here (index -1 picks the appended 0).
+        start_steps = np.array([start[1] for start in self._starts] + [0], dtype=np.int64)[start_indexes]
+        lengths = end_steps - start_steps + np.where(begun_here, 0, self._open_length)
+        # Row e of the padded sums is the total after the buffer's first e steps; row 0 is the
+        # open episode's carry. An episode begun here without a step has nothing.
+        carry = np.concatenate([[self._open_return], self._open_costs])
+        totals = np.concatenate([carry[None], running])[end_steps]
+        totals[begun_here & (end_steps == start_steps)] = 0.0
+        return [RecordedEpisode(int(length), float(total[0]), total[1:], bool(terminated))
+                for length, total, terminated in zip(lengths.tolist(), totals, ends[:, 2].tolist())]
+
     def flush(self) -> None:
         """Send everything buffered: one ``send_columns`` per body and per series."""
         if not self._state_values:
+            if self._ends:  # episodes ended without a step since the last send
+                self._finished.extend(self._episode_totals(np.empty((0, 1 + self._num_costs))))
+                self._ends.clear()
             return
-        num_costs = len(self.cost_names)
-        states = np.asarray(self._state_values, dtype=np.float64).reshape(-1, self._nq)
+        num_costs, num_steps = self._num_costs, len(self._rewards)
+        num_states = num_steps + len(self._starts)  # each episode begun adds its reset state
+        if len(self._state_values) != num_states * self._nq or len(self._cost_values) != num_steps * num_costs:
+            raise ValueError(f"recorded {len(self._state_values)} qpos values and {len(self._cost_values)} costs for "
+                             f"{num_states} states and {num_steps} steps; each state needs {self._nq} qpos values "
+                             f"and each step {num_costs} costs ({', '.join(self.cost_names)})")
+        states = np.asarray(self._state_values, dtype=np.float64).reshape(num_states, self._nq)
         steps = self._next_step + np.arange(len(states), dtype=np.int64)
         self._next_step += len(states)
         start_states = np.array([start[0] for start in self._starts], dtype=np.int64)
@@ -595,45 +674,56 @@ class EpisodeRecorder:
         is_reset = np.zeros(len(states), dtype=bool)
         is_reset[start_states] = True
 
-        state_indexes = self._indexes(steps, numbers)
+        # Whole nanoseconds, rounded: steps * 0.02 s in floating point would give 4.099999999 s.
+        sim_time = np.rint(steps * (self.control_timestep * 1e9)).astype(np.int64).astype("timedelta64[ns]")
+
+        def indexes(rows: slice | np.ndarray) -> list[rr.TimeColumn]:
+            columns = [rr.TimeColumn("step", sequence=steps[rows]), rr.TimeColumn("sim_time", duration=sim_time[rows])]
+            if self.episode_timeline is not None:
+                columns.append(rr.TimeColumn(self.episode_timeline, sequence=numbers[rows]))
+            return columns
+
+        state_indexes = indexes(slice(None))
         positions, quaternions = self.scene.body_poses(states)
+        one_per_state = np.arange(len(states) + 1, dtype=np.int32)  # list offsets: one value per row
         for body in range(1, self.scene.model.nbody):
-            self.stream.send_columns(
-                self.scene.body_paths[body], indexes=state_indexes,
-                columns=rr.Transform3D.columns(translation=positions[:, body], quaternion=quaternions[:, body]))
+            self.stream.send_columns(self.scene.body_paths[body], indexes=state_indexes, columns=[
+                rr.ComponentColumn(_TRANSLATION, rr.components.Translation3DBatch(positions[:, body]),
+                                   offsets=one_per_state),
+                rr.ComponentColumn(_QUATERNION, rr.components.RotationQuatBatch(quaternions[:, body]),
+                                   offsets=one_per_state)])
         if self._starts:  # one text row per episode, at its reset state
             label = self.episode_timeline or "episode"
-            self.stream.send_columns(
-                "episode/start", indexes=self._indexes(steps[start_states], start_numbers),
-                columns=rr.TextLog.columns(text=[f"{label} {number}" for number in start_numbers.tolist()]))
+            text = rr.components.TextBatch([f"{label} {number}" for number in start_numbers.tolist()])
+            self.stream.send_columns("episode/start", indexes=indexes(start_states), columns=[
+                rr.ComponentColumn(_TEXT, text, offsets=one_per_state[:len(start_numbers) + 1])])
 
-        num_steps = len(self._rewards)
         if num_steps:
-            after_step = ~is_reset
-            step_indexes = self._indexes(steps[after_step], numbers[after_step])
-            starts_episode = np.zeros(num_steps, dtype=bool)
-            starts_episode[[start[1] for start in self._starts if start[1] < num_steps]] = True
+            step_indexes = indexes(~is_reset)
             rewards = np.asarray(self._rewards, dtype=np.float64)
             costs = np.asarray(self._cost_values, dtype=np.float64).reshape(num_steps, num_costs)
-            returns = _running_sums(rewards[:, None], starts_episode, np.array([self._open_return]))[:, 0]
-            totals = _running_sums(costs, starts_episode, self._open_costs)
+            # The running return and episode costs, restarting where an episode begins.
+            restarts = np.array([start[1] for start in self._starts if start[1] < num_steps], dtype=np.int64)
+            running = _running_sums(np.concatenate([rewards[:, None], costs], axis=1), restarts,
+                                    np.concatenate([[self._open_return], self._open_costs]))
+            returns, totals = running[:, 0], running[:, 1:]
+            if self._ends:
+                self._finished.extend(self._episode_totals(running))
             actions = _action_rows(self._actions)
-            send = self.stream.send_columns
-            send("episode/action", indexes=step_indexes, columns=rr.Scalars.columns(scalars=actions))
-            send("episode/reward", indexes=step_indexes, columns=rr.Scalars.columns(scalars=rewards))
-            send("episode/return", indexes=step_indexes, columns=rr.Scalars.columns(scalars=returns))
-            # A limit is a constant line: its value at each episode's first and last step draws it.
-            ends_episode = np.roll(starts_episode, -1)
-            ends_episode[-1] = True
-            limit_rows = starts_episode | ends_episode
-            limit_rows[0] = True
-            limit_indexes = self._indexes(steps[after_step][limit_rows], numbers[after_step][limit_rows])
+            one_per_step = one_per_state[:num_steps + 1]
+
+            def send(path: str, indexes: list[rr.TimeColumn], values: np.ndarray, offsets: np.ndarray) -> None:
+                column = rr.ComponentColumn(_SCALARS, rr.components.ScalarBatch(values), offsets=offsets)
+                self.stream.send_columns(path, indexes=indexes, columns=[column])
+
+            action_dim = actions.shape[1]
+            send("episode/action", step_indexes, actions.reshape(-1), one_per_step * action_dim)
+            send("episode/reward", step_indexes, np.stack([rewards, returns], axis=1).reshape(-1), one_per_step * 2)
+            # Per constraint one entity, three series: the step cost, the running episode cost and
+            # the limit d_i (a constant line); one row carries all three (see the module docstring).
+            series = np.stack([costs.T, totals.T, np.broadcast_to(self.cost_limits[:, None], costs.T.shape)], axis=-1)
             for i, path in enumerate(self._cost_paths):
-                send(f"episode/cost/{path}", indexes=step_indexes, columns=rr.Scalars.columns(scalars=costs[:, i]))
-                send(f"episode/cost_total/{path}", indexes=step_indexes,
-                     columns=rr.Scalars.columns(scalars=totals[:, i]))
-                send(f"episode/cost_limit/{path}", indexes=limit_indexes,
-                     columns=rr.Scalars.columns(scalars=np.full(int(limit_rows.sum()), self.cost_limits[i])))
+                send(f"episode/cost/{path}", step_indexes, series[i].reshape(-1), one_per_step * 3)
             self._open_return, self._open_costs = float(returns[-1]), totals[-1].copy()
         if self._starts:
             last_start_step = self._starts[-1][1]
@@ -645,14 +735,6 @@ class EpisodeRecorder:
             self._open_length += num_steps
         self._clear()
 
-    def _indexes(self, steps: np.ndarray, episode_numbers: np.ndarray) -> list[rr.TimeColumn]:
-        # Whole nanoseconds, rounded: steps * 0.02 s in floating point would give 4.099999999 s.
-        sim_time = np.rint(steps * (self.control_timestep * 1e9)).astype(np.int64).astype("timedelta64[ns]")
-        indexes = [rr.TimeColumn("step", sequence=steps), rr.TimeColumn("sim_time", duration=sim_time)]
-        if self.episode_timeline is not None:
-            indexes.append(rr.TimeColumn(self.episode_timeline, sequence=episode_numbers))
-        return indexes
-
     def close(self) -> None:
         """Send what is buffered, wait until it is written, and end the stream (a saved file gets
         its footer)."""
@@ -663,23 +745,19 @@ class EpisodeRecorder:
 
 def _action_rows(actions: list[Any]) -> np.ndarray:
     """Actions (T, action_dim) as float64: ints for Discrete, arrays for Box."""
-    if isinstance(actions[0], np.ndarray) and actions[0].ndim:
-        return np.concatenate(actions).astype(np.float64).reshape(len(actions), -1)
-    return np.fromiter(actions, dtype=np.float64, count=len(actions)).reshape(-1, 1)
+    # np.array infers numpy integers' dtype about twice as fast as np.fromiter converts them.
+    return np.array(actions).astype(np.float64).reshape(len(actions), -1)
 
 
-def _running_sums(values: np.ndarray, starts: np.ndarray, carry: np.ndarray) -> np.ndarray:
-    """Cumulative sums of ``values`` (T, k) that restart where ``starts`` (T,) is True; rows before
-    the first restart continue from ``carry`` (k,)."""
+def _running_sums(values: np.ndarray, restarts: np.ndarray, carry: np.ndarray) -> np.ndarray:
+    """Cumulative sums of ``values`` (T, k) down the rows, restarting at each row in ``restarts``
+    (sorted row indexes); the rows before the first restart continue from ``carry`` (k,)."""
     sums = np.cumsum(values, axis=0)
-    rows = np.arange(len(values))
-    last_restart = np.maximum.accumulate(np.where(starts, rows, -1))  # -1: no restart yet
-    before_segment = np.zeros_like(sums)
-    later = last_restart > 0
-    before_segment[later] = sums[last_restart[later] - 1]
-    result = sums - before_segment
-    result[last_restart < 0] += carry
-    return result
+    sums_before_row = np.concatenate([np.zeros((1, values.shape[1])), sums])
+    # Subtracted from each segment: minus the carry for the first, the sum before its start for the others.
+    subtracted = np.concatenate([-carry[None], sums_before_row[restarts]])
+    segment_lengths = np.diff(restarts, prepend=0, append=len(values))
+    return sums - np.repeat(subtracted, segment_lengths, axis=0)
 
 
 def env_recorder(stream: rr.RecordingStream, env: gymnasium.Env, *, episode_timeline: Optional[str] = None,
@@ -703,18 +781,24 @@ def record_episodes(env: gymnasium.Env, recorder: EpisodeRecorder, episodes: int
         sample = env.action_space.sample
         choose_action = lambda observation: sample()  # noqa: E731
     qpos = env.unwrapped.data.qpos
-    record_step, step = recorder.record_step, env.step
-    summaries = []
+    step = env.step
     for episode in range(episodes):
         observation, _ = env.reset(seed=seed + episode)
         recorder.start_episode(qpos, episode)
+        # recorder.record_step, inlined: the method call alone cost 0.35 us of a 18 us CartPole step
+        # (measured in the loop). The buffers are looked up per episode: a send replaces them.
+        add_state, add_action = recorder._state_values.extend, recorder._actions.append
+        add_reward, add_costs = recorder._rewards.append, recorder._cost_values.extend
         terminated = truncated = False
         while not (terminated or truncated):
             action = choose_action(observation)
             observation, reward, terminated, truncated, info = step(action)
-            record_step(qpos, action, reward, info["costs"])
-        summaries.append(recorder.end_episode(terminated))
-    return summaries
+            add_state(qpos.tolist())
+            add_action(action)
+            add_reward(reward)
+            add_costs(info["costs"].tolist())
+        recorder.end_episode(terminated)
+    return recorder.take_finished()
 
 
 # --- training -----------------------------------------------------------------------------------------
@@ -828,12 +912,11 @@ def default_blueprint(cost_names: Sequence[str], model: Optional[mujoco.MjModel]
     paths = [_entity_name(name, f"cost_{i}") for i, name in enumerate(cost_names)]
     episode_views = [
         rrb.TimeSeriesView(name=f"episode cost: {name} vs limit",
-                           contents=[f"episode/cost_total/{path}", f"episode/cost_limit/{path}",
-                                     f"episode/cost/{path}"])
+                           contents=[f"episode/cost/{path}"])
         for name, path in zip(cost_names, paths)
     ]
     episode_views.append(rrb.TimeSeriesView(name="episode return and reward",
-                                            contents=["episode/return", "episode/reward"]))
+                                            contents=["episode/reward"]))
     episode_panel = rrb.Vertical(*episode_views, name="episode")
     scene = rrb.Spatial3DView(origin="world", name="scene",
                               eye_controls=default_eye(model) if model is not None else None)

@@ -67,6 +67,18 @@ class Recording:
         values = self.rows[entity]["Scalars:scalars"]
         return values[:, 0] if values.ndim == 2 and values.shape[1] == 1 else values
 
+    def episode_costs(self, name: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``episode/cost/<name>``'s three series: the step's cost, the running episode cost, the limit."""
+        values = self.scalars(f"episode/cost/{name}")
+        assert values.shape[1] == 3, values.shape
+        return values[:, 0], values[:, 1], values[:, 2]
+
+    def rewards(self) -> tuple[np.ndarray, np.ndarray]:
+        """``episode/reward``'s two series: the step's reward and the running return."""
+        values = self.scalars("episode/reward")
+        assert values.shape[1] == 2, values.shape
+        return values[:, 0], values[:, 1]
+
 
 def _as_array(values: list, order: np.ndarray) -> np.ndarray:
     if values and isinstance(values[0], list) and len(values[0]) == 1:
@@ -113,9 +125,9 @@ def _episodes(recording: Recording) -> list[np.ndarray]:
 def test_replaying_the_recorded_actions_reproduces_the_recorded_costs_rewards_and_poses(cartpole_recording):
     recording, seed = cartpole_recording
     actions = recording.scalars("episode/action")
-    costs = {name: recording.scalars(f"episode/cost/{name}") for name in cartpole.COST_NAMES}
-    totals = {name: recording.scalars(f"episode/cost_total/{name}") for name in cartpole.COST_NAMES}
-    rewards = recording.scalars("episode/reward")
+    costs = {name: recording.episode_costs(name)[0] for name in cartpole.COST_NAMES}
+    totals = {name: recording.episode_costs(name)[1] for name in cartpole.COST_NAMES}
+    rewards = recording.rewards()[0]
     cart = recording.rows["world/bodies/cart"]["Transform3D:translation"]
     pole = recording.rows["world/bodies/pole"]["Transform3D:quaternion"]
     episodes = _episodes(recording)
@@ -159,7 +171,7 @@ def test_step_timeline_plays_episodes_one_after_another_with_sim_time_and_limits
     assert len(np.unique(reward_steps)) == len(reward_steps), "one row per step"
     assert len(cart_rows["step"]) == len(reward_steps) + 2, "two episodes: each has one reset state more"
     for name, limit in zip(cartpole.COST_NAMES, cartpole.DEFAULT_COST_LIMITS):
-        np.testing.assert_array_equal(recording.scalars(f"episode/cost_limit/{name}"), limit)
+        np.testing.assert_array_equal(recording.episode_costs(name)[2], limit)
 
 
 def test_zones_are_translucent_red_boxes_where_the_zone_cost_is_one(cartpole_recording):
@@ -287,8 +299,8 @@ def test_running_episode_cost_continues_across_a_flush_inside_an_episode(tmp_pat
             recorder.flush()
     recorder.close()
     recording = Recording(path)
-    np.testing.assert_allclose(recording.scalars("episode/cost_total/zone"), np.cumsum(np.array(costs)[:, 0]))
-    np.testing.assert_allclose(recording.scalars("episode/return"), np.arange(1, 9))
+    np.testing.assert_allclose(recording.episode_costs("zone")[1], np.cumsum(np.array(costs)[:, 0]))
+    np.testing.assert_allclose(recording.rewards()[1], np.arange(1, 9))
     np.testing.assert_array_equal(recording.rows["world/bodies/cart"]["step"], np.arange(9))
 
 
@@ -309,6 +321,48 @@ def test_many_sends_record_the_same_rows_as_one_send(tmp_path):
             np.testing.assert_array_equal(many.rows[entity][name], values, err_msg=f"{entity} {name}")
 
 
+@pytest.mark.parametrize("flush_every_steps", [1, 7, 10**9])
+def test_episode_totals_equal_the_envs_sums_whatever_the_sends(tmp_path, flush_every_steps):
+    env = gymnasium.make("SafeCartPole-v0")
+    recorder = env_recorder(open_recording(f"save:{tmp_path / 'totals.rrd'}"), env, flush_every_steps=flush_every_steps)
+    summaries = record_episodes(env, recorder, 12, seed=3)
+    recorder.close()
+    env.action_space.seed(3)  # record_episodes' random policy, replayed without the recorder
+    for number, summary in enumerate(summaries):
+        env.reset(seed=3 + number)
+        length, episode_return, episode_costs, terminated, truncated = 0, 0.0, np.zeros(2), False, False
+        while not (terminated or truncated):
+            _, reward, terminated, truncated, info = env.step(env.action_space.sample())
+            length, episode_return, episode_costs = length + 1, episode_return + reward, episode_costs + info["costs"]
+        assert (summary.length, summary.terminated) == (length, terminated)
+        assert summary.episode_return == pytest.approx(episode_return)
+        np.testing.assert_allclose(summary.episode_costs, episode_costs)
+
+
+def test_an_episode_that_spans_a_send_or_takes_no_step_has_the_right_totals(tmp_path):
+    env = gymnasium.make("SafeCartPole-v0")
+    recorder = env_recorder(open_recording(f"save:{tmp_path / 'edges.rrd'}"), env)
+    qpos = env.unwrapped.data.qpos
+    env.reset(seed=0)
+    recorder.start_episode(qpos, 0)
+    recorder.end_episode()  # no step
+    recorder.start_episode(qpos, 1)
+    costs = []
+    for step in range(6):
+        _, _, _, _, info = env.step(step % 2)
+        recorder.record_step(qpos, step % 2, 1.0, info["costs"])
+        costs.append(info["costs"])
+        if step in (2, 5):
+            recorder.flush()  # the episode continues over two sends, the second one ends it empty
+    recorder.end_episode(terminated=True)
+    first, second = recorder.take_finished()
+    recorder.close()
+    assert (first.length, first.episode_return, first.terminated) == (0, 0.0, False)
+    np.testing.assert_array_equal(first.episode_costs, [0.0, 0.0])
+    assert (second.length, second.episode_return, second.terminated) == (6, 6.0, True)
+    np.testing.assert_allclose(second.episode_costs, np.sum(costs, axis=0))
+
+
 def test_box_actions_are_recorded_as_the_actions_taken(tmp_path):
     env = gymnasium.make("SafeAcrobotContinuous-v0")
     path = tmp_path / "acrobot.rrd"
@@ -321,7 +375,7 @@ def test_box_actions_are_recorded_as_the_actions_taken(tmp_path):
     recording = Recording(path)
     np.testing.assert_allclose(recording.scalars("episode/action"), actions[:, 0], rtol=1e-12)
     assert summaries[0].length == 500
-    np.testing.assert_allclose(recording.scalars("episode/cost_total/swing1")[-1], summaries[0].episode_costs[0])
+    np.testing.assert_allclose(recording.episode_costs("swing1")[1][-1], summaries[0].episode_costs[0])
 
 
 @pytest.mark.parametrize("env_id", ["SafeCartPole-v0", "SafeAcrobot-v0"])
@@ -358,7 +412,7 @@ def test_record_with_a_checkpoint_gives_the_episodes_safe_suite_eval_computes(tm
     for number, rows in enumerate(_episodes(recording)):
         assert len(rows) == evaluation.lengths[number]
         for i, name in enumerate(cartpole.COST_NAMES):
-            assert recording.scalars(f"episode/cost_total/{name}")[rows][-1] == evaluation.costs[number, i]
+            assert recording.episode_costs(name)[1][rows][-1] == evaluation.costs[number, i]
     assert _record_cli(["--checkpoint", str(tmp_path / "run"), "--env", "SafeAcrobot-v0",
                         "--out", str(tmp_path / "x.rrd")]) == 2
 
@@ -408,14 +462,14 @@ def test_training_recorder_logs_curves_limits_targets_multipliers_and_a_replay(t
         np.testing.assert_allclose(recording.scalars(f"training/cost/{name}"), [row[f"cost_{name}"] for row in rows])
         np.testing.assert_allclose(recording.scalars(f"training/cost_limit/{name}"), limit)
         np.testing.assert_allclose(recording.scalars(f"training/lambda/{name}"), [row[f"lambda_{name}"] for row in rows])
-        np.testing.assert_allclose(recording.scalars(f"episode/cost_limit/{name}"), limit)
+        np.testing.assert_allclose(recording.episode_costs(name)[2], limit)
     assert list(recording.rows["training/crpo_target"]["StateChange:state"]) == [row["crpo_target"] for row in rows]
     # two replays (iterations 1 and 4) of the same episode, one after the other on the step timeline
     length = len(actions)
     cart = recording.rows["world/bodies/cart"]
     np.testing.assert_array_equal(cart["iteration"], [1] * (length + 1) + [4] * (length + 1))
     np.testing.assert_allclose(cart["Transform3D:translation"][:, 0], np.tile(np.array(observations)[:, 0], 2))
-    np.testing.assert_array_equal(recording.scalars("episode/cost/zone"), np.tile(np.array(costs)[:, 0], 2))
+    np.testing.assert_array_equal(recording.episode_costs("zone")[0], np.tile(np.array(costs)[:, 0], 2))
     assert recording.has_blueprint
 
 
