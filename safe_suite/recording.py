@@ -42,6 +42,7 @@ cost (``safe-suite perf`` measures it).
 
 from __future__ import annotations
 
+import array
 import math
 import numbers
 import os
@@ -565,14 +566,14 @@ class EpisodeRecorder:
         self._log_styles()
 
     def _clear(self) -> None:
-        # Flat lists of floats: appending is cheapest per step (array.array's frombytes, with the
-        # dtype check it needs, measured slower in the stepping loop), and they convert fast.
-        self._state_values: list[float] = []  # qpos of every state, reset states included
+        # States and costs: flat float64 buffers that take an array's bytes (100 ns less per
+        # array than extending a list with its values) and that numpy reads without converting.
+        self._state_values = array.array("d")  # qpos of every state, reset states included
         self._starts: list[tuple[int, int, int]] = []  # (state index, step index, number) per episode begun
         self._ends: list[tuple[int, int, bool]] = []  # (step index, index into _starts or -1, terminated)
         self._actions: list[Any] = []
-        self._rewards: list[float] = []
-        self._cost_values: list[float] = []
+        self._rewards: list[float] = []  # a list: appending a float costs a third of array.append
+        self._cost_values = array.array("d")
 
     def _log_styles(self) -> None:
         log = self.stream.log
@@ -589,15 +590,15 @@ class EpisodeRecorder:
     def start_episode(self, qpos: np.ndarray, number: int) -> None:
         """A new episode from the reset state ``qpos`` (nq,); ``number`` goes on the episode timeline."""
         self._starts.append((len(self._state_values) // self._nq, len(self._rewards), int(number)))
-        self._state_values.extend(np.asarray(qpos, dtype=np.float64).reshape(self._nq).tolist())
+        self._state_values.frombytes(np.asarray(qpos, dtype=np.float64).reshape(self._nq).tobytes())
 
     def record_step(self, qpos: np.ndarray, action: Any, reward: float, costs: np.ndarray) -> None:
         """One env step: the state after it (``qpos``, an array, copied), the action, its reward and
         ``info["costs"]`` (an array, copied)."""
-        self._state_values.extend(qpos.tolist())
+        self._state_values.frombytes(np.asarray(qpos, dtype=np.float64).tobytes())
         self._actions.append(action)
         self._rewards.append(reward)
-        self._cost_values.extend(costs.tolist())
+        self._cost_values.frombytes(np.asarray(costs, dtype=np.float64).tobytes())
 
     def end_episode(self, terminated: bool = False) -> None:
         """Close the episode; sends the buffer once it holds ``flush_every_steps`` steps.
@@ -616,6 +617,16 @@ class EpisodeRecorder:
         finished, self._finished = self._finished, []
         return finished
 
+    def _buffer_lengths(self) -> tuple[int, int, int, int]:
+        return len(self._state_values), len(self._starts), len(self._rewards), len(self._cost_values)
+
+    def _truncate(self, lengths: tuple[int, int, int, int]) -> None:
+        """Forget what was buffered after :meth:`_buffer_lengths` returned ``lengths`` (no send in
+        between); for ``record_episodes``, which appends the steps itself."""
+        num_state_values, num_starts, num_steps, num_cost_values = lengths
+        del self._state_values[num_state_values:], self._starts[num_starts:], self._cost_values[num_cost_values:]
+        del self._actions[num_steps:], self._rewards[num_steps:]
+
     def record_episode(self, qpos: np.ndarray, actions: np.ndarray, rewards: np.ndarray, costs: np.ndarray,
                        number: int) -> None:
         """A whole episode at once, then sent: states (L + 1, nq) from the reset state on, actions
@@ -626,10 +637,10 @@ class EpisodeRecorder:
             raise ValueError(f"an episode of {length} steps needs {length + 1} states and {length} actions and "
                              f"costs; got {qpos.shape[0]}, {len(actions)}, {len(costs)}")
         self.start_episode(qpos[0], number)
-        self._state_values.extend(qpos[1:].reshape(-1).tolist())
+        self._state_values.frombytes(qpos[1:].tobytes())
         self._actions.extend(np.asarray(actions))
         self._rewards.extend(np.asarray(rewards, dtype=np.float64).tolist())
-        self._cost_values.extend(np.asarray(costs, dtype=np.float64).reshape(-1).tolist())
+        self._cost_values.frombytes(np.asarray(costs, dtype=np.float64).tobytes())
         self.flush()
 
     def _episode_totals(self, running: np.ndarray) -> list[RecordedEpisode]:
@@ -663,7 +674,7 @@ class EpisodeRecorder:
             raise ValueError(f"recorded {len(self._state_values)} qpos values and {len(self._cost_values)} costs for "
                              f"{num_states} states and {num_steps} steps; each state needs {self._nq} qpos values "
                              f"and each step {num_costs} costs ({', '.join(self.cost_names)})")
-        states = np.asarray(self._state_values, dtype=np.float64).reshape(num_states, self._nq)
+        states = np.frombuffer(self._state_values, dtype=np.float64).reshape(num_states, self._nq)
         steps = self._next_step + np.arange(len(states), dtype=np.int64)
         self._next_step += len(states)
         start_states = np.array([start[0] for start in self._starts], dtype=np.int64)
@@ -701,7 +712,7 @@ class EpisodeRecorder:
         if num_steps:
             step_indexes = indexes(~is_reset)
             rewards = np.asarray(self._rewards, dtype=np.float64)
-            costs = np.asarray(self._cost_values, dtype=np.float64).reshape(num_steps, num_costs)
+            costs = np.frombuffer(self._cost_values, dtype=np.float64).reshape(num_steps, num_costs)
             # The running return and episode costs, restarting where an episode begins.
             restarts = np.array([start[1] for start in self._starts if start[1] < num_steps], dtype=np.int64)
             running = _running_sums(np.concatenate([rewards[:, None], costs], axis=1), restarts,
@@ -780,23 +791,29 @@ def record_episodes(env: gymnasium.Env, recorder: EpisodeRecorder, episodes: int
         env.action_space.seed(seed)
         sample = env.action_space.sample
         choose_action = lambda observation: sample()  # noqa: E731
-    qpos = env.unwrapped.data.qpos
+    qpos = env.unwrapped.data.qpos  # MuJoCo's float64 array, updated in place by each step
     step = env.step
     for episode in range(episodes):
         observation, _ = env.reset(seed=seed + episode)
+        buffered = recorder._buffer_lengths()
         recorder.start_episode(qpos, episode)
-        # recorder.record_step, inlined: the method call alone cost 0.35 us of a 18 us CartPole step
-        # (measured in the loop). The buffers are looked up per episode: a send replaces them.
-        add_state, add_action = recorder._state_values.extend, recorder._actions.append
-        add_reward, add_costs = recorder._rewards.append, recorder._cost_values.extend
+        # recorder.record_step, inlined and without its conversions: the call and the checks cost
+        # 0.4 us of a 15-18 us CartPole step (measured in this loop). The buffers are looked up
+        # per episode (a send replaces them); the costs' dtype is checked once per episode.
+        add_state, add_action = recorder._state_values.frombytes, recorder._actions.append
+        add_reward, add_costs = recorder._rewards.append, recorder._cost_values.frombytes
         terminated = truncated = False
         while not (terminated or truncated):
             action = choose_action(observation)
             observation, reward, terminated, truncated, info = step(action)
-            add_state(qpos.tolist())
+            add_state(qpos.tobytes())
             add_action(action)
             add_reward(reward)
-            add_costs(info["costs"].tolist())
+            add_costs(info["costs"].tobytes())
+        if info["costs"].dtype != np.float64:
+            recorder._truncate(buffered)  # the buffer keeps the episodes before this one only
+            raise TypeError(f"{env.spec.id if env.spec else type(env.unwrapped).__name__}: info['costs'] must be "
+                            f"a float64 array (the suite's tasks build one), got {info['costs'].dtype}")
         recorder.end_episode(terminated)
     return recorder.take_finished()
 

@@ -589,3 +589,24 @@ def test_perf_times_the_same_episodes_plain_and_recorded(tmp_path):
     table = perf.format_recording_table(cases)
     assert all(case.steps > 0 and case.name in table for case in cases)
     assert len(cases) == 3
+
+
+class _IntegerCosts(gymnasium.Wrapper):
+    """A task whose info["costs"] is not float64 (the suite's tasks all build float64 arrays)."""
+
+    def step(self, action):
+        observation, reward, terminated, truncated, info = self.env.step(action)
+        return observation, reward, terminated, truncated, {**info, "costs": info["costs"].astype(np.int64)}
+
+
+def test_costs_that_are_not_float64_fail_the_episode_and_leave_the_buffer_as_it_was(tmp_path):
+    env = gymnasium.make("SafeCartPole-v0")
+    path = tmp_path / "ints.rrd"
+    recorder = env_recorder(open_recording(f"save:{path}"), env)
+    record_episodes(env, recorder, 2, seed=0)
+    with pytest.raises(TypeError, match="float64"):
+        record_episodes(_IntegerCosts(env), recorder, 1, seed=5)
+    recorder.close()
+    recording = Recording(path)
+    assert len(recording.rows["episode/start"]["step"]) == 2, "only the two good episodes were sent"
+    assert len(recording.rows["world/bodies/cart"]["step"]) == len(recording.rows["episode/reward"]["step"]) + 2
