@@ -316,21 +316,23 @@ def build_recording_cases(folder: str, scale: float = 1.0) -> list[RecordingCase
 
 
 def measure_recording(cases: list[RecordingCase], rounds: int) -> None:
-    """Time each case plain and recorded, interleaved, ``rounds`` times after a warm-up."""
+    """Time each case plain and recorded, interleaved, ``rounds`` times after a warm-up; the two
+    swap places every round, so that neither always runs second (on a warmer or busier machine)."""
     for case in cases:
         case.plain()
         case.recorded()
-    for _ in range(rounds):
+    for round_number in range(rounds):
         for case in cases:
-            start = time.perf_counter()
-            case.steps = case.plain()
-            case.plain_seconds.append(time.perf_counter() - start)
-            start = time.perf_counter()
-            recorded_steps = case.recorded()
-            case.recorded_seconds.append(time.perf_counter() - start)
-            if recorded_steps != case.steps:
-                raise RuntimeError(f"{case.name}: the recorded run took {recorded_steps} steps, the plain one "
-                                   f"{case.steps}; they must replay the same episodes")
+            runs = [(case.plain, case.plain_seconds), (case.recorded, case.recorded_seconds)]
+            steps = []
+            for run, seconds in runs if round_number % 2 == 0 else runs[::-1]:
+                start = time.perf_counter()
+                steps.append(run())
+                seconds.append(time.perf_counter() - start)
+            case.steps = steps[0]
+            if steps[0] != steps[1]:
+                raise RuntimeError(f"{case.name}: the recorded run took a different number of steps "
+                                   f"({steps[0]} and {steps[1]}); they must replay the same episodes")
 
 
 def format_recording_table(cases: list[RecordingCase]) -> str:

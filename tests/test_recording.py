@@ -578,19 +578,6 @@ def test_record_cli_bad_input_exits_2(tmp_path, capsys):
     assert len(errors) == 4 and all(line.startswith("safe-suite record: error:") for line in errors)
 
 
-# --- the overhead table of safe-suite perf ---------------------------------------------------------------------
-
-
-def test_perf_times_the_same_episodes_plain_and_recorded(tmp_path):
-    from safe_suite import perf
-
-    cases = perf.build_recording_cases(str(tmp_path), scale=0.05)
-    perf.measure_recording(cases, rounds=1)  # raises if a recorded run takes other episodes than the plain one
-    table = perf.format_recording_table(cases)
-    assert all(case.steps > 0 and case.name in table for case in cases)
-    assert len(cases) == 3
-
-
 class _IntegerCosts(gymnasium.Wrapper):
     """A task whose info["costs"] is not float64 (the suite's tasks all build float64 arrays)."""
 
@@ -610,3 +597,17 @@ def test_costs_that_are_not_float64_fail_the_episode_and_leave_the_buffer_as_it_
     recording = Recording(path)
     assert len(recording.rows["episode/start"]["step"]) == 2, "only the two good episodes were sent"
     assert len(recording.rows["world/bodies/cart"]["step"]) == len(recording.rows["episode/reward"]["step"]) + 2
+
+
+# --- the overhead table of safe-suite perf ---------------------------------------------------------------------
+
+
+def test_perf_times_the_same_episodes_plain_and_recorded(tmp_path):
+    from safe_suite import perf
+
+    cases = perf.build_recording_cases(str(tmp_path), scale=0.05)
+    perf.measure_recording(cases, rounds=1)  # raises if a recorded run takes other episodes than the plain one
+    table = perf.format_recording_table(cases)
+    assert all(case.steps > 0 and case.name in table for case in cases)
+    assert len(cases) == 3
+
