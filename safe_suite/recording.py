@@ -374,26 +374,26 @@ class MujocoScene:
         return positions, quaternions
 
 
-Component = Any
+_Component = Any
 """One coordinate of a pose over S states: a Python float while it is the same in every state
 (world, fixed offsets, axes), else an (S,) array. Arithmetic on floats folds constants, and
 products with 0 or 1 are skipped, so a fixed part of the chain or a zero axis component costs no
 array operation."""
 
 
-def _product(a: Component, b: Component) -> Component:
-    if a.__class__ is float:
-        if a == 0.0 or a == 1.0:
-            return 0.0 if a == 0.0 else b
-    if b.__class__ is float:
-        if b == 0.0 or b == 1.0:
-            return 0.0 if b == 0.0 else a
+def _product(a: _Component, b: _Component) -> _Component:
+    for constant, other in ((a, b), (b, a)):
+        if constant.__class__ is float:
+            if constant == 0.0:
+                return 0.0
+            if constant == 1.0:
+                return other
     return a * b
 
 
-def _signed_sum(*terms: tuple[float, Component, Component]) -> Component:
+def _signed_sum(*terms: tuple[float, _Component, _Component]) -> _Component:
     """The sum of sign * a * b over ``terms``, skipping zero products."""
-    total: Component = 0.0
+    total: _Component = 0.0
     for sign, a, b in terms:
         product = _product(a, b)
         if product.__class__ is float and product == 0.0:
@@ -405,7 +405,7 @@ def _signed_sum(*terms: tuple[float, Component, Component]) -> Component:
     return total
 
 
-def _quaternion_product(a: Sequence[Component], b: Sequence[Component]) -> list[Component]:
+def _quaternion_product(a: Sequence[_Component], b: Sequence[_Component]) -> list[_Component]:
     """The Hamilton product of (w, x, y, z) quaternions."""
     aw, ax, ay, az = a
     bw, bx, by, bz = b
@@ -415,14 +415,14 @@ def _quaternion_product(a: Sequence[Component], b: Sequence[Component]) -> list[
             _signed_sum((1, aw, bz), (1, ax, by), (-1, ay, bx), (1, az, bw))]
 
 
-def _cross(a: Sequence[Component], b: Sequence[Component]) -> list[Component]:
+def _cross(a: Sequence[_Component], b: Sequence[_Component]) -> list[_Component]:
     ax, ay, az = a
     bx, by, bz = b
     return [_signed_sum((1, ay, bz), (-1, az, by)), _signed_sum((1, az, bx), (-1, ax, bz)),
             _signed_sum((1, ax, by), (-1, ay, bx))]
 
 
-def _rotate_by(quaternion: Sequence[Component], vector: Sequence[Component]) -> list[Component]:
+def _rotate_by(quaternion: Sequence[_Component], vector: Sequence[_Component]) -> list[_Component]:
     """``vector`` rotated by the unit (w, x, y, z) ``quaternion``: v + w t + u x t, t = 2 u x v."""
     axis = quaternion[1:]
     twice_cross = [_product(2.0, c) for c in _cross(axis, vector)]
@@ -430,11 +430,11 @@ def _rotate_by(quaternion: Sequence[Component], vector: Sequence[Component]) -> 
             for v, t, c in zip(vector, twice_cross, _cross(axis, twice_cross))]
 
 
-def _added(a: Sequence[Component], b: Sequence[Component], sign: float = 1.0) -> list[Component]:
+def _added(a: Sequence[_Component], b: Sequence[_Component], sign: float = 1.0) -> list[_Component]:
     return [_signed_sum((1, x, 1.0), (sign, y, 1.0)) for x, y in zip(a, b)]
 
 
-def _normalized(quaternion: Sequence[Component]) -> list[Component]:
+def _normalized(quaternion: Sequence[_Component]) -> list[_Component]:
     norm = np.sqrt(_signed_sum(*[(1, c, c) for c in quaternion]))
     return [c if c.__class__ is float and c == 0.0 else c / norm for c in quaternion]
 
@@ -447,14 +447,14 @@ def _vectorised_kinematics(model: mujoco.MjModel, states: np.ndarray) -> tuple[n
     Each body starts at its parent's pose composed with its own offset (body_pos, body_quat); its
     joints then act in order: a free joint sets the pose from qpos; a slide moves along its axis by
     qpos - qpos0; a hinge (axis-angle by qpos - qpos0) or a ball (the qpos quaternion) rotates the
-    body about the joint's anchor. Coordinates are :data:`Component` s, so only what a joint moves
+    body about the joint's anchor. Coordinates are :data:`_Component` s, so only what a joint moves
     costs array operations (CartPole's cart: one coordinate).
     """
     joint = mujoco.mjtJoint
     columns = [states[:, i] for i in range(model.nq)]
     qpos0 = model.qpos0.tolist()
-    body_positions: list[list[Component]] = [[0.0, 0.0, 0.0]]
-    body_quaternions: list[list[Component]] = [[1.0, 0.0, 0.0, 0.0]]
+    body_positions: list[list[_Component]] = [[0.0, 0.0, 0.0]]
+    body_quaternions: list[list[_Component]] = [[1.0, 0.0, 0.0, 0.0]]
     for body in range(1, model.nbody):
         parent = model.body_parentid[body]
         first_joint, joint_count = model.body_jntadr[body], model.body_jntnum[body]
