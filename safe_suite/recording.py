@@ -737,6 +737,8 @@ class EpisodeRecorder:
             for i, path in enumerate(self._cost_paths):
                 send(f"episode/cost/{path}", step_indexes, series[i].reshape(-1), one_per_step * 3)
             self._open_return, self._open_costs = float(returns[-1]), totals[-1].copy()
+        elif self._ends:  # episodes ended without a step (their reset states are sent above)
+            self._finished.extend(self._episode_totals(np.empty((0, 1 + num_costs))))
         if self._starts:
             last_start_step = self._starts[-1][1]
             self._open_number = self._starts[-1][2]

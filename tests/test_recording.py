@@ -361,6 +361,12 @@ def test_an_episode_that_spans_a_send_or_takes_no_step_has_the_right_totals(tmp_
     np.testing.assert_array_equal(first.episode_costs, [0.0, 0.0])
     assert (second.length, second.episode_return, second.terminated) == (6, 6.0, True)
     np.testing.assert_allclose(second.episode_costs, np.sum(costs, axis=0))
+    recorder = env_recorder(open_recording(f"save:{tmp_path / 'empty.rrd'}"), env)
+    recorder.start_episode(qpos, 0)
+    recorder.end_episode()
+    (only,) = recorder.take_finished()  # a send that holds a reset state and no step
+    recorder.close()
+    assert (only.length, only.episode_return) == (0, 0.0)
 
 
 def test_box_actions_are_recorded_as_the_actions_taken(tmp_path):
