@@ -664,17 +664,23 @@ class EpisodeRecorder:
 
     def flush(self) -> None:
         """Send everything buffered: one ``send_columns`` per body and per series."""
-        if not self._state_values:
-            if self._ends:  # episodes ended without a step since the last send
-                self._finished.extend(self._episode_totals(np.empty((0, 1 + self._num_costs))))
-                self._ends.clear()
-            return
         num_costs, num_steps = self._num_costs, len(self._rewards)
         num_states = num_steps + len(self._starts)  # each episode begun adds its reset state
         if len(self._state_values) != num_states * self._nq or len(self._cost_values) != num_steps * num_costs:
             raise ValueError(f"recorded {len(self._state_values)} qpos values and {len(self._cost_values)} costs for "
                              f"{num_states} states and {num_steps} steps; each state needs {self._nq} qpos values "
                              f"and each step {num_costs} costs ({', '.join(self.cost_names)})")
+        rewards = np.asarray(self._rewards, dtype=np.float64)
+        costs = np.frombuffer(self._cost_values, dtype=np.float64).reshape(num_steps, num_costs)
+        # The running return and episode costs, restarting where an episode begins.
+        restarts = np.array([start[1] for start in self._starts if start[1] < num_steps], dtype=np.int64)
+        running = _running_sums(np.concatenate([rewards[:, None], costs], axis=1), restarts,
+                                np.concatenate([[self._open_return], self._open_costs]))
+        if self._ends:
+            self._finished.extend(self._episode_totals(running))
+        if not num_states:  # only episodes ended without a step since the last send
+            self._clear()
+            return
         states = np.frombuffer(self._state_values, dtype=np.float64).reshape(num_states, self._nq)
         steps = self._next_step + np.arange(len(states), dtype=np.int64)
         self._next_step += len(states)
@@ -712,15 +718,7 @@ class EpisodeRecorder:
 
         if num_steps:
             step_indexes = indexes(~is_reset)
-            rewards = np.asarray(self._rewards, dtype=np.float64)
-            costs = np.frombuffer(self._cost_values, dtype=np.float64).reshape(num_steps, num_costs)
-            # The running return and episode costs, restarting where an episode begins.
-            restarts = np.array([start[1] for start in self._starts if start[1] < num_steps], dtype=np.int64)
-            running = _running_sums(np.concatenate([rewards[:, None], costs], axis=1), restarts,
-                                    np.concatenate([[self._open_return], self._open_costs]))
             returns, totals = running[:, 0], running[:, 1:]
-            if self._ends:
-                self._finished.extend(self._episode_totals(running))
             actions = _action_rows(self._actions)
             one_per_step = one_per_state[:num_steps + 1]
 
@@ -737,8 +735,6 @@ class EpisodeRecorder:
             for i, path in enumerate(self._cost_paths):
                 send(f"episode/cost/{path}", step_indexes, series[i].reshape(-1), one_per_step * 3)
             self._open_return, self._open_costs = float(returns[-1]), totals[-1].copy()
-        elif self._ends:  # episodes ended without a step (their reset states are sent above)
-            self._finished.extend(self._episode_totals(np.empty((0, 1 + num_costs))))
         if self._starts:
             last_start_step = self._starts[-1][1]
             self._open_number = self._starts[-1][2]
@@ -800,8 +796,8 @@ def record_episodes(env: gymnasium.Env, recorder: EpisodeRecorder, episodes: int
         observation, _ = env.reset(seed=seed + episode)
         buffered = recorder._buffer_lengths()
         recorder.start_episode(qpos, episode)
-        # recorder.record_step, inlined and without its conversions: the call and the checks cost
-        # 0.4 us of a 15-18 us CartPole step (measured in this loop). The buffers are looked up
+        # recorder.record_step, inlined and without its conversions: the call and the conversions
+        # cost 0.8 us of a 17 us CartPole step (measured in this loop). The buffers are looked up
         # per episode (a send replaces them); the costs' dtype is checked once per episode.
         add_state, add_action = recorder._state_values.frombytes, recorder._actions.append
         add_reward, add_costs = recorder._rewards.append, recorder._cost_values.frombytes
