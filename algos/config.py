@@ -49,7 +49,8 @@ class TrainConfig:
     steps_per_iteration: int = 4000
     """Env steps collected per iteration, over all vector envs together."""
     num_envs: Optional[int] = None
-    """Sub-envs of the batched vector env, each running steps_per_iteration / num_envs steps; unset = the most that each still run one full-length episode (4000 steps: CartPole 20, Acrobot 8)."""
+    """Sub-envs of the batched vector env, each running steps_per_iteration / num_envs steps; unset = the most that each still
+    run one full-length episode (4000 steps: CartPole 20, Acrobot 8)."""
     cost_limits: Optional[tuple[float, ...]] = None
     """Limits d_i on the undiscounted episode costs, in the env's cost_names order; unset = env defaults."""
 
@@ -57,7 +58,8 @@ class TrainConfig:
     hidden_sizes: tuple[int, ...] = (128, 128)
     """Hidden layer widths of the policy and of each critic (the paper: 128, 128)."""
     normalize_observations: bool = True
-    """Standardise observations with running mean / std of all observations seen so far (on by default; 2-seed checks without it showed no measurable difference on either task)."""
+    """Standardise observations with running mean / std of all observations seen so far (on by default; 2-seed checks without
+    it showed no measurable difference on either task)."""
     initial_log_std: float = -0.5
     """Initial log standard deviation of the Gaussian policy (Box actions only)."""
 
@@ -87,7 +89,9 @@ class TrainConfig:
     cg_iterations: int = 10
     """Conjugate gradient iterations solving F x = g."""
     fvp_subsample: int = 5
-    """Fisher-vector products on every k-th sample of the batch (as OpenAI Baselines' TRPO; 1 = all samples, as Spinning Up); the gradient and the line search use the whole batch. 5 made `train --iterations 10` 1.35x faster on CartPole and 1.57x on Acrobot (docs/trainers.md)."""
+    """Fisher-vector products on every k-th sample of the batch (as OpenAI Baselines' TRPO; 1 = all samples, as Spinning Up);
+    the gradient and the line search use the whole batch. 5 made `train --iterations 10` 1.35x faster on CartPole and 1.57x
+    on Acrobot (docs/trainers.md)."""
     cg_damping: float = 0.1
     """Damping added to the Fisher-vector product (F + damping I) for CG."""
     line_search_steps: int = 10
@@ -101,7 +105,8 @@ class TrainConfig:
     crpo_rule: str = "max"
     """Which violated constraint a CRPO cost step lowers (line 9): 'max' excess, 'random' or 'first'."""
     crpo_estimate: str = "episodes"
-    """CRPO's J_i (line 4): 'episodes' = mean cost of the batch's finished episodes; 'critic' = mean cost critic value at the batch's start states."""
+    """CRPO's J_i (line 4): 'episodes' = mean cost of the batch's finished episodes; 'critic' = mean cost critic value at the
+    batch's start states."""
     rectification: str = "plain"
     """CRPO cost step: 'plain' (Algorithm 1) or 'projected' (this suite's variant: no first-order reward loss)."""
 
@@ -113,7 +118,8 @@ class TrainConfig:
     torch_threads: int = 1
     """torch.set_num_threads for this run (1 keeps runs deterministic and parallel runs fair)."""
     env_threads: int = 1
-    """MuJoCo threads of the batched vector env (results do not depend on it; 1 measured fastest, 2x faster rollouts than 2 threads, because the batches are small and the policy runs between steps)."""
+    """MuJoCo threads of the batched vector env (results do not depend on it; 1 measured fastest, 2x faster rollouts than 2
+    threads, because the batches are small and the policy runs between steps)."""
 
     def validate(self) -> "TrainConfig":
         """Check every value that does not need the env; raise ConfigError naming the field."""
@@ -223,7 +229,7 @@ def field_docs(config_type: type) -> dict[str, str]:
         if (isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name)
                 and isinstance(following, ast.Expr) and isinstance(following.value, ast.Constant)
                 and isinstance(following.value.value, str)):
-            docs[node.target.id] = following.value.value.strip()
+            docs[node.target.id] = " ".join(following.value.value.split())  # one line for --help
     return docs
 
 

@@ -41,8 +41,7 @@ from algos.crpo import CRPOWeighting
 from algos.networks import CriticEnsemble, ObservationNormalizer, Policy, make_policy
 from algos.pdo import PDOWeighting
 from algos.rollout import EpisodeTrace, Rollout, collect_rollout, compute_gae, episode_trace
-from algos.trpo import (PolicyBatch, RewardOnly, StepTarget, WeightingRule, fit_critics, standardize,
-                        trpo_step)
+from algos.trpo import PolicyBatch, RewardOnly, StepTarget, WeightingRule, fit_critics, standardize, trpo_step
 
 CHECKPOINT = "checkpoint.pt"
 OUTPUT_POLICY = "policy_out.pt"
@@ -486,7 +485,7 @@ def train(config: TrainConfig, out_dir: str | os.PathLike, resume: bool = False,
         write_metrics(out / METRICS, state.metrics)
         if state.output_policy is not None:
             bundle = state.output_policy
-            _atomic_write(out / OUTPUT_POLICY, lambda handle: torch.save(bundle, handle))
+            _atomic_write(out / OUTPUT_POLICY, lambda handle, bundle=bundle: torch.save(bundle, handle))
         if not checkpoint_path.exists():
             save_checkpoint(out, config, state)
         return _loop(config, state, venv, out, recorder, progress)
@@ -523,7 +522,7 @@ def _loop(config: TrainConfig, state: TrainingState, venv, out: Path, recorder: 
             write_metrics(out / METRICS, state.metrics)
             if state.output_policy is not None and state.output_policy["iteration"] == iteration + 1:
                 bundle = state.output_policy
-                _atomic_write(out / OUTPUT_POLICY, lambda handle: torch.save(bundle, handle))
+                _atomic_write(out / OUTPUT_POLICY, lambda handle, bundle=bundle: torch.save(bundle, handle))
             save_checkpoint(out, config, state)
             io_seconds = time.perf_counter() - io_start
             state.wall_time += io_seconds

@@ -16,8 +16,7 @@ import numpy as np
 import torch
 
 from algos.networks import CriticEnsemble, Policy, flat_parameters, set_flat_parameters
-from algos.trust_region import (backtracking_line_search, conjugate_gradient,
-                                fisher_vector_product, flat_grad)
+from algos.trust_region import backtracking_line_search, conjugate_gradient, fisher_vector_product, flat_grad
 
 
 class StepTarget(NamedTuple):

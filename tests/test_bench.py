@@ -177,7 +177,8 @@ def test_claims_on_synthetic_runs_match_hand_computed_numbers(tmp_path):
     assert "mean |J/d - 1| CRPO 0.00 vs PDO 0.50 -> holds" in text
     assert "CRPO 1,000 steps (2/2 seeds) vs PDO 1,000 steps (2/2 seeds) -> a tie within noise" in text
     # (d) means 104 and 105: range 1, seed stds 0 and 5 -> 2.5, ratio 0.4
-    assert "(d) CRPO over eta: return 2: 104.0, 0.5: 105.0; feasible 100%, 100%; range of means 1.0 = 0.4 x the seed std 2.5 -> holds" in text
+    assert ("(d) CRPO over eta: return 2: 104.0, 0.5: 105.0; feasible 100%, 100%; "
+            "range of means 1.0 = 0.4 x the seed std 2.5 -> holds") in text
     # (e) means 90 and 15: range 75, seed stds 0 and 5 -> 2.5, ratio 30
     assert "(e) PDO over dual_lr: return 0.05: 15.0, 0.005: 90.0" in text
     assert "range of means 75.0 = 30.0 x the seed std 2.5 -> holds" in text

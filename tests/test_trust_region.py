@@ -7,8 +7,7 @@ import torch
 
 from algos.networks import CategoricalPolicy, GaussianPolicy, flat_parameters
 from algos.trpo import PolicyBatch, StepTarget, trpo_step
-from algos.trust_region import (backtracking_line_search, conjugate_gradient,
-                                fisher_vector_product, flat_grad)
+from algos.trust_region import backtracking_line_search, conjugate_gradient, fisher_vector_product, flat_grad
 
 torch.set_num_threads(1)
 

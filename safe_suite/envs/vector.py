@@ -16,7 +16,6 @@ from typing import Any, Sequence
 import mujoco
 import mujoco.batch
 import numpy as np
-from gymnasium import spaces
 from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
