@@ -25,6 +25,13 @@ CRPO_RULES = ("max", "random", "first")
 CRPO_ESTIMATES = ("episodes", "critic")
 RECTIFICATIONS = ("plain", "projected")
 
+# Bounds on sizes, so that a config read from a file cannot ask for tens of GB (a (128, 128) network
+# has 17k parameters; 4096-wide layers already hold 16M each).
+MAX_HIDDEN_WIDTH = 4096
+MAX_HIDDEN_LAYERS = 8
+MAX_STEPS_PER_ITERATION = 10_000_000
+MAX_NUM_ENVS = 65_536
+
 # The paper's tuned dual step sizes (Appendix A), used when ``dual_lr`` is left unset.
 PAPER_DUAL_LR = {"SafeCartPole": 0.005, "SafeAcrobot": 0.0005}
 
@@ -131,8 +138,13 @@ class TrainConfig:
             _check(self.num_envs >= 1, "num_envs", "a positive integer", self.num_envs)
             _check(self.steps_per_iteration % self.num_envs == 0, "steps_per_iteration",
                    f"a multiple of num_envs ({self.num_envs})", self.steps_per_iteration)
-        _check(len(self.hidden_sizes) >= 1 and all(h >= 1 for h in self.hidden_sizes),
-               "hidden_sizes", "positive widths such as 128,128", self.hidden_sizes)
+        _check(1 <= len(self.hidden_sizes) <= MAX_HIDDEN_LAYERS
+               and all(1 <= h <= MAX_HIDDEN_WIDTH for h in self.hidden_sizes), "hidden_sizes",
+               f"1 to {MAX_HIDDEN_LAYERS} widths in [1, {MAX_HIDDEN_WIDTH}] such as 128,128", self.hidden_sizes)
+        _check(self.steps_per_iteration <= MAX_STEPS_PER_ITERATION, "steps_per_iteration",
+               f"at most {MAX_STEPS_PER_ITERATION:,}", self.steps_per_iteration)
+        if self.num_envs is not None:
+            _check(self.num_envs <= MAX_NUM_ENVS, "num_envs", f"at most {MAX_NUM_ENVS:,}", self.num_envs)
         for name in ("gamma", "gae_lambda", "cost_gamma", "cost_gae_lambda"):
             value = getattr(self, name)
             if value is not None:
@@ -183,7 +195,7 @@ class TrainConfig:
         unknown = sorted(set(data) - set(hints))
         if unknown:
             raise ConfigError(f"config has unknown keys {unknown}; valid keys: {', '.join(field_names(cls))}")
-        values = {k: _from_json(v, hints[k]) for k, v in data.items()}
+        values = {k: _from_json(k, v, hints[k]) for k, v in data.items()}
         return cls(**values)
 
 
@@ -300,19 +312,26 @@ def apply_overrides(config: Any, assignments: Sequence[str]) -> Any:
     return dataclasses.replace(config, **changes)
 
 
-def _from_json(value: Any, annotation: Any) -> Any:
+def _from_json(key: str, value: Any, annotation: Any) -> Any:
+    """A JSON value as the field's type; ConfigError when it is not of that type (a file is data)."""
     origin = typing.get_origin(annotation)
-    if value is None:
-        return None
     if origin in (typing.Union, types.UnionType):
+        if value is None:
+            return None
         inner = [a for a in typing.get_args(annotation) if a is not type(None)][0]
-        return _from_json(value, inner)
+        return _from_json(key, value, inner)
     if origin is tuple:
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{key} must be a list, got {value!r}")
         element = typing.get_args(annotation)[0]
-        return tuple(_from_json(v, element) for v in value)
-    if annotation is float:
+        return tuple(_from_json(key, v, element) for v in value)
+    if annotation is float and isinstance(value, (int, float)) and not isinstance(value, bool):
         return float(value)
-    return value
+    if annotation is int and isinstance(value, int) and not isinstance(value, bool):
+        return value
+    if annotation in (bool, str) and isinstance(value, annotation):
+        return value
+    raise ConfigError(f"{key} must be {getattr(annotation, '__name__', annotation)}, got {value!r}")
 
 
 def config_help(config_type: type = TrainConfig) -> str:

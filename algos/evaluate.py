@@ -11,7 +11,8 @@ import torch
 
 from algos.config import TrainConfig
 from algos.networks import ObservationNormalizer, Policy, make_policy
-from algos.train import CHECKPOINT, OUTPUT_POLICY, TrainingError, load_checkpoint, make_vector_env
+from algos.run_folder import CHECKPOINT, OUTPUT_POLICY, CorruptFile, config_from_data, load_torch_file
+from algos.train import make_vector_env
 
 
 class Evaluation(NamedTuple):
@@ -51,23 +52,28 @@ class SavedPolicy(NamedTuple):
 def load_saved_policy(path: str | os.PathLike) -> SavedPolicy:
     """The policy of a ``checkpoint.pt`` / ``policy_out.pt`` (or a run folder), with its normaliser.
 
-    Raises FileNotFoundError or TrainingError with a message for the user.
+    Raises FileNotFoundError, ``run_folder.RunFolderError`` (a corrupted or foreign file) or
+    ConfigError (a config naming an env safe_suite does not register, or sizes out of bounds),
+    with a message for the user. Nothing read from the file is imported or allocated unchecked.
     """
     import gymnasium
 
     import safe_suite  # noqa: F401  (registers the ids)
 
     file = resolve_policy_file(path)
-    saved = load_checkpoint(file)
+    saved = load_torch_file(file)
     if not isinstance(saved, dict) or saved.get("kind") not in ("checkpoint", "policy"):
-        raise TrainingError(f"{file} is not a safe-suite checkpoint or policy file")
-    config = TrainConfig.from_json_dict(saved["config"])
+        raise CorruptFile(f"{file} is not a safe-suite checkpoint or policy file")
+    config = config_from_data(saved.get("config"), str(file))
     torch.set_num_threads(config.torch_threads)
     env = gymnasium.make(config.env_id)  # only for its spaces
     observation_space, action_space = env.observation_space, env.action_space
     env.close()
     policy = make_policy(observation_space, action_space, config.hidden_sizes, config.initial_log_std)
-    policy.load_state_dict(saved["policy"])
+    try:
+        policy.load_state_dict(saved["policy"])
+    except (RuntimeError, KeyError, TypeError) as error:
+        raise CorruptFile(f"{file}: the saved weights do not fit its config ({str(error).splitlines()[0]})") from None
     normalizer = ObservationNormalizer(int(np.prod(observation_space.shape)))
     state = saved["normalizer"]
     normalizer.load_state_dict({"enabled": state["enabled"], "mean": state["mean"].numpy(),

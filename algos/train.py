@@ -9,29 +9,26 @@ One iteration (Algorithm 1 of the CRPO paper, with TRPO as the inner optimiser):
    episodes the batch finished;
 4. the weighting rule (TRPO: reward; CRPO: lines 5-10; PDO: dual ascent) picks the advantage
    weights, and one TRPO step follows them (``trpo.trpo_step``);
-5. metrics.csv gets a row, checkpoint.pt the whole state (both written atomically).
+5. checkpoint.pt gets the whole state (the commit point), then metrics.csv its row (``algos.run_folder``
+   owns these files and their guarantees: fingerprint, lock, checksum, atomic writes).
 
 Everything random in iteration t is seeded from (seed, t): the env resets, the action noise, the
 critic minibatches, CRPO's draws. With the checkpointed state that makes a resumed run identical to
 an uninterrupted one.
 
-A run folder holds ``config.json``, ``metrics.csv``, ``checkpoint.pt`` and, for CRPO,
-``policy_out.pt`` (w_out, uniform over N_0).
+A run folder holds ``config.json``, ``run.json``, ``metrics.csv``, ``checkpoint.pt`` and, for CRPO,
+``policy_out.pt`` (w_out, uniform over N_0); see ``algos.run_folder``.
 """
 
 from __future__ import annotations
 
 import copy
-import csv
 import dataclasses
-import io
-import json
 import os
-import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping, Optional, Protocol
+from typing import Any, Mapping, Optional, Protocol, Sequence
 
 import numpy as np
 import torch
@@ -41,13 +38,11 @@ from algos.crpo import CRPOWeighting
 from algos.networks import CriticEnsemble, ObservationNormalizer, Policy, make_policy
 from algos.pdo import PDOWeighting
 from algos.rollout import EpisodeTrace, Rollout, collect_rollout, compute_gae, episode_trace
+from algos.run_folder import CHECKPOINT, RunFolder, config_differences, config_from_data, save_torch_file
 from algos.trpo import PolicyBatch, RewardOnly, StepTarget, WeightingRule, fit_critics, standardize, trpo_step
 
-CHECKPOINT = "checkpoint.pt"
-OUTPUT_POLICY = "policy_out.pt"
-METRICS = "metrics.csv"
-CONFIG = "config.json"
-CHECKPOINT_FORMAT = 1
+CHECKPOINT_FORMAT = 2
+"""Format 2: the file carries its sha256 (``algos.run_folder``); format 1 files are refused."""
 
 
 class Recorder(Protocol):
@@ -143,10 +138,51 @@ def max_episode_steps(env_id: str) -> Optional[int]:
 
     import safe_suite  # registers the ids
 
+    module, _, bare = env_id.rpartition(":")
     try:
-        return gymnasium.spec(env_id).max_episode_steps
-    except gymnasium.error.Error:
+        if module and module != "safe_suite":
+            import importlib
+
+            importlib.import_module(module)  # a module:Id the user typed (see check_env_id)
+        return gymnasium.spec(bare).max_episode_steps
+    except (gymnasium.error.Error, ImportError):
         raise ConfigError(f"unknown env {env_id!r}; expected one of {', '.join(safe_suite.ENV_IDS)}") from None
+
+
+def check_env_id(env_id: str) -> str:
+    """``env_id`` as typed on the command line, when it names a constrained task; else ConfigError.
+
+    The suite's ids (with or without ``safe_suite:``) are accepted; ``module:Id`` imports ``module``,
+    as ``gymnasium.make`` would (the user typed it), and is accepted when ``Id`` then has a vector
+    entry point and its env reports ``cost_names`` and ``cost_limits``. Ids read from files go
+    through ``run_folder.check_suite_env_id`` instead, which never imports.
+    """
+    import importlib
+
+    import gymnasium
+
+    import safe_suite
+
+    bare = env_id.split(":")[-1]
+    expected = f"expected one of {', '.join(safe_suite.ENV_IDS)}"
+    if bare in safe_suite.ENV_IDS and env_id in (bare, f"safe_suite:{bare}"):
+        return env_id
+    if ":" in env_id:
+        module = env_id.split(":")[0]
+        try:
+            importlib.import_module(module)
+        except ImportError as error:
+            raise ConfigError(f"env {env_id!r}: cannot import {module!r} ({error}); {expected}") from None
+        spec = gymnasium.registry.get(bare)
+        if spec is not None and spec.vector_entry_point is not None:
+            try:
+                env_costs(bare, None)
+                return env_id
+            except (ConfigError, AttributeError):
+                pass
+        raise ConfigError(f"env {env_id!r} is not a constrained task with a vector entry point and "
+                          f"cost_names / cost_limits; {expected}")
+    raise ConfigError(f"unknown env {env_id!r}; {expected} (or module:Id of a constrained task)")
 
 
 def resolve_num_envs(config: TrainConfig) -> TrainConfig:
@@ -157,23 +193,55 @@ def resolve_num_envs(config: TrainConfig) -> TrainConfig:
     return dataclasses.replace(config, num_envs=num_envs)
 
 
+def env_costs(env_id: str, cost_limits: Optional[Sequence[float]]) -> tuple[tuple[str, ...], tuple[float, ...]]:
+    """The cost names of ``env_id`` and the limits a run uses (``cost_limits``, else the env's defaults)."""
+    import gymnasium
+
+    import safe_suite  # noqa: F401  (registers the ids)
+
+    kwargs = {} if cost_limits is None else {"cost_limits": tuple(cost_limits)}
+    try:
+        env = gymnasium.make(env_id, **kwargs)
+    except (ValueError, TypeError, gymnasium.error.Error) as error:
+        raise ConfigError(f"cannot make {env_id}: {error}") from None
+    try:
+        task = env.unwrapped
+        return tuple(task.cost_names), tuple(float(d) for d in task.cost_limits)
+    finally:
+        env.close()
+
+
 def resolve_config(config: TrainConfig, venv) -> TrainConfig:
     """Fill the env-dependent defaults (cost limits, PDO dual step) and check the batch shape."""
-    num_costs = len(venv.cost_names)
-    limits = tuple(float(d) for d in venv.cost_limits)
+    return _resolve(config, tuple(venv.cost_names), tuple(float(d) for d in venv.cost_limits), venv.num_envs)
+
+
+def resolve_run_config(config: TrainConfig) -> TrainConfig:
+    """The config ``train`` records in ``config.json``, every default filled, without a vector env.
+
+    ``safe-suite bench`` compares it with a run folder's before training anything.
+    """
+    config = resolve_num_envs(config.validate())
+    names, limits = env_costs(config.env_id, config.cost_limits)
+    return _resolve(config, names, limits, int(config.num_envs or 1))
+
+
+def _resolve(config: TrainConfig, cost_names: tuple[str, ...], default_limits: tuple[float, ...],
+             num_envs: int) -> TrainConfig:
+    num_costs = len(cost_names)
     if config.cost_limits is not None and len(config.cost_limits) != num_costs:
-        raise ConfigError(f"cost_limits needs {num_costs} values ({', '.join(venv.cost_names)}), "
+        raise ConfigError(f"cost_limits needs {num_costs} values ({', '.join(cost_names)}), "
                           f"got {len(config.cost_limits)}")
     dual_lr = config.dual_lr if config.dual_lr is not None else default_dual_lr(config.env_id)
-    resolved = dataclasses.replace(config, cost_limits=limits, dual_lr=dual_lr)
+    resolved = dataclasses.replace(config, cost_limits=default_limits, dual_lr=dual_lr)
     needs_episodes = config.algo == "pdo" or (config.algo == "crpo" and config.crpo_estimate == "episodes")
     max_steps = max_episode_steps(config.env_id)
-    steps_per_env = config.steps_per_iteration // venv.num_envs
+    steps_per_env = config.steps_per_iteration // num_envs
     if needs_episodes and max_steps is not None and steps_per_env < max_steps:
         raise ConfigError(
-            f"each of the {venv.num_envs} sub-envs runs {steps_per_env} steps an iteration, fewer than "
+            f"each of the {num_envs} sub-envs runs {steps_per_env} steps an iteration, fewer than "
             f"{config.env_id}'s episode limit of {max_steps}, so no episode is sure to finish and J_i "
-            f"cannot be estimated; raise steps_per_iteration to >= {max_steps * venv.num_envs} or "
+            f"cannot be estimated; raise steps_per_iteration to >= {max_steps * num_envs} or "
             f"lower num_envs")
     return resolved
 
@@ -332,37 +400,7 @@ def _learn(config: TrainConfig, state: TrainingState, venv, iteration: int, roll
     return row, update_seconds
 
 
-# --- run folder ------------------------------------------------------------------------------------------
-
-
-def _atomic_write(path: Path, write) -> None:
-    """Write via a temporary file in the same folder and rename it over ``path``."""
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            write(handle)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
-def write_metrics(path: Path, rows: list[dict]) -> None:
-    text = io.StringIO()
-    if rows:
-        writer = csv.DictWriter(text, fieldnames=list(rows[0].keys()), lineterminator="\n")
-        writer.writeheader()
-        writer.writerows(rows)
-    data = text.getvalue().encode()
-    _atomic_write(path, lambda handle: handle.write(data))
-
-
-def read_metrics(path: Path) -> list[dict[str, str]]:
-    with open(path, newline="") as handle:
-        return list(csv.DictReader(handle))
+# --- checkpoints (the files themselves: algos.run_folder) ------------------------------------------------
 
 
 def _normalizer_state(normalizer: ObservationNormalizer) -> dict:
@@ -386,8 +424,9 @@ def policy_bundle(config: TrainConfig, state: TrainingState, iteration: int) -> 
             "normalizer": _normalizer_state(state.normalizer)}
 
 
-def save_checkpoint(out_dir: Path, config: TrainConfig, state: TrainingState) -> None:
-    checkpoint = {
+def checkpoint_dict(config: TrainConfig, state: TrainingState) -> dict:
+    """Everything checkpoint.pt holds: the config and the whole training state."""
+    return {
         "kind": "checkpoint",
         "format": CHECKPOINT_FORMAT,
         "config": config.to_json_dict(),
@@ -401,17 +440,6 @@ def save_checkpoint(out_dir: Path, config: TrainConfig, state: TrainingState) ->
         "output_policy": state.output_policy,
         "metrics": state.metrics,
     }
-    _atomic_write(out_dir / CHECKPOINT, lambda handle: torch.save(checkpoint, handle))
-
-
-def load_checkpoint(path: Path) -> dict:
-    try:
-        return torch.load(path, map_location="cpu", weights_only=True)
-    except FileNotFoundError:
-        raise
-    except Exception as error:  # a file that is not one of our checkpoints
-        raise TrainingError(f"{path} is not a readable checkpoint ({type(error).__name__}); expected "
-                            f"a run folder's {CHECKPOINT} or {OUTPUT_POLICY}") from None
 
 
 def restore_state(state: TrainingState, checkpoint: dict) -> None:
@@ -424,16 +452,6 @@ def restore_state(state: TrainingState, checkpoint: dict) -> None:
     state.wall_time = float(checkpoint["wall_time"])
     state.output_policy = checkpoint["output_policy"]
     state.metrics = list(checkpoint["metrics"])
-
-
-def _config_differences(stored: TrainConfig, current: TrainConfig) -> list[str]:
-    differences = []
-    now_values = current.to_json_dict()
-    for key, value in stored.to_json_dict().items():
-        now = now_values[key]
-        if key != "iterations" and value != now:
-            differences.append(f"{key} {value!r} (folder) vs {now!r} (now)")
-    return differences
 
 
 def _save_failure(out_dir: Path, iteration: int, quantity: str, state: TrainingState,
@@ -450,7 +468,7 @@ def _save_failure(out_dir: Path, iteration: int, quantity: str, state: TrainingS
         dump["batch"] = {name: torch.from_numpy(np.ascontiguousarray(getattr(rollout, name)))
                          for name in ("observations", "raw_observations", "actions", "signals",
                                       "terminations", "truncations", "final_observations")}
-    _atomic_write(path, lambda handle: torch.save(dump, handle))
+    save_torch_file(path, dump)
     return path
 
 
@@ -459,46 +477,51 @@ def _save_failure(out_dir: Path, iteration: int, quantity: str, state: TrainingS
 
 def train(config: TrainConfig, out_dir: str | os.PathLike, resume: bool = False,
           recorder: Optional[Recorder] = None, progress: bool = True) -> TrainResult:
-    """Train ``config`` into the run folder ``out_dir`` (continuing its checkpoint when ``resume``)."""
+    """Train ``config`` into the run folder ``out_dir`` (continuing its checkpoint when ``resume``).
+
+    The folder is locked for the whole call (``run_folder.FolderLocked`` if another command holds
+    it). Resuming a run with a higher ``iterations`` extends it; any other change of settings is a
+    TrainingError naming the keys. A corrupted checkpoint is ``run_folder.CorruptFile``; a file
+    that cannot be written, ``run_folder.RunFolderError``.
+    """
     config = resolve_num_envs(config.validate())
-    out = Path(out_dir)
-    torch.set_num_threads(config.torch_threads)
-    venv = make_vector_env(config.env_id, config.num_envs, config.cost_limits, config.env_threads)
-    try:
-        config = resolve_config(config, venv)
-        state = build_state(config, venv)
-        checkpoint_path = out / CHECKPOINT
-        if checkpoint_path.exists():
-            if not resume:
-                raise TrainingError(f"{out} already holds a run ({CHECKPOINT}); pass --resume to "
-                                    f"continue it or choose another --out")
-            checkpoint = load_checkpoint(checkpoint_path)
-            stored = TrainConfig.from_json_dict(checkpoint["config"])
-            differences = _config_differences(stored, config)
-            if differences:
-                raise TrainingError(f"{out} was started with other settings: {'; '.join(differences)}; "
-                                    f"resume with the same settings or choose another --out")
-            restore_state(state, checkpoint)
-        out.mkdir(parents=True, exist_ok=True)
-        config_text = json.dumps(config.to_json_dict(), indent=2).encode()
-        _atomic_write(out / CONFIG, lambda handle: handle.write(config_text))
-        write_metrics(out / METRICS, state.metrics)
-        if state.output_policy is not None:
-            bundle = state.output_policy
-            _atomic_write(out / OUTPUT_POLICY, lambda handle, bundle=bundle: torch.save(bundle, handle))
-        if not checkpoint_path.exists():
-            save_checkpoint(out, config, state)
-        return _loop(config, state, venv, out, recorder, progress)
-    finally:
-        venv.close()
+    folder = RunFolder(out_dir)
+    with folder.lock():
+        torch.set_num_threads(config.torch_threads)
+        venv = make_vector_env(config.env_id, config.num_envs, config.cost_limits, config.env_threads)
+        try:
+            config = resolve_config(config, venv)
+            state = build_state(config, venv)
+            if folder.has_checkpoint():
+                if not resume:
+                    raise TrainingError(f"{folder.path} already holds a run ({CHECKPOINT}); pass --resume to "
+                                        f"continue it or choose another --out")
+                checkpoint = folder.load_checkpoint()
+                stored = config_from_data(checkpoint.get("config"), str(folder.checkpoint_path))
+                differences = config_differences(stored, config, int(checkpoint["iterations_done"]))
+                if differences:
+                    raise TrainingError(f"{folder.path} holds a run with other settings: {'; '.join(differences)}; "
+                                        f"resume with the same settings or choose another --out")
+                restore_state(state, checkpoint)
+            manifest = folder.start(config)
+            if state.iterations_done == 0 and not folder.has_checkpoint():
+                folder.commit(checkpoint_dict(config, state), None, write_output_policy=False)
+            else:  # the checkpoint is the commit point: what follows from it is rewritten from it
+                folder.write_derived(state.metrics, state.output_policy)
+            result = _loop(config, state, venv, folder, recorder, progress)
+            if state.iterations_done >= config.iterations:
+                folder.finish(manifest, config.iterations)
+            return result
+        finally:
+            venv.close()
 
 
-def _loop(config: TrainConfig, state: TrainingState, venv, out: Path, recorder: Optional[Recorder],
+def _loop(config: TrainConfig, state: TrainingState, venv, folder: RunFolder, recorder: Optional[Recorder],
           progress: bool) -> TrainResult:
     from tqdm import tqdm
 
     cost_names = tuple(venv.cost_names)
-    result = TrainResult(out, state.iterations_done, state.iterations_done * config.steps_per_iteration,
+    result = TrainResult(folder.path, state.iterations_done, state.iterations_done * config.steps_per_iteration,
                          cost_names=cost_names, cost_limits=tuple(config.cost_limits or ()))
     if state.metrics:
         result.last_metrics = dict(state.metrics[-1])
@@ -511,19 +534,16 @@ def _loop(config: TrainConfig, state: TrainingState, venv, out: Path, recorder: 
                 row, _, rollout_seconds, update_seconds = run_iteration(
                     config, state, venv, iteration, recorder)
             except NonFiniteError as error:
-                path = _save_failure(out, iteration, str(error), state, getattr(error, "rollout", None))
-                raise NonFiniteError(f"{error}; the state before it is in {out / CHECKPOINT}, the "
+                path = _save_failure(folder.path, iteration, str(error), state, getattr(error, "rollout", None))
+                raise NonFiniteError(f"{error}; the state before it is in {folder.checkpoint_path}, the "
                                      f"state after it in {path}") from None
             io_start = time.perf_counter()
             state.wall_time += io_start - started
             row["wall_time"] = round(state.wall_time, 3)
             state.metrics.append(row)
             state.iterations_done = iteration + 1
-            write_metrics(out / METRICS, state.metrics)
-            if state.output_policy is not None and state.output_policy["iteration"] == iteration + 1:
-                bundle = state.output_policy
-                _atomic_write(out / OUTPUT_POLICY, lambda handle, bundle=bundle: torch.save(bundle, handle))
-            save_checkpoint(out, config, state)
+            new_output = state.output_policy is not None and state.output_policy["iteration"] == iteration + 1
+            folder.commit(checkpoint_dict(config, state), state.output_policy, write_output_policy=new_output)
             io_seconds = time.perf_counter() - io_start
             state.wall_time += io_seconds
             result.rollout_seconds += rollout_seconds

@@ -7,7 +7,9 @@ Heavy imports (torch, the trainers) happen inside ``run_train`` / ``run_eval`` s
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
+from pathlib import Path
 from typing import Optional
 
 from algos.config import ALGORITHMS, ConfigError, TrainConfig, apply_overrides, config_help
@@ -70,30 +72,71 @@ def _fail(message: str, status: int = 2) -> int:
     return status
 
 
+def keep_earlier_recording(mode: Optional[str]) -> tuple[Optional[str], str]:
+    """``--rerun save:PATH`` never overwrites: an existing PATH keeps it, and the new recording goes
+    beside it as ``PATH-2.rrd`` (``-3``, ...). Returns the mode to use and a note for the user ('' if none).
+    """
+    if mode is None or not mode.startswith("save:"):
+        return mode, ""
+    from algos.run_folder import next_free_path
+
+    path = Path(mode[len("save:"):])
+    free = next_free_path(path)
+    if free == path:
+        return mode, ""
+    return f"save:{free}", f"{path} exists and is kept; this recording goes to {free}"
+
+
 def run_train(args: argparse.Namespace) -> int:
     try:
         config = build_train_config(args)
-        recorder = make_recorder(args.rerun, config, args.rerun_every)
+        out = Path(args.out)
+        if out.exists() and not out.is_dir():
+            raise ConfigError(f"--out {out} is an existing file; expected a run folder (new, or one to --resume)")
+        from algos.train import check_env_id
+
+        check_env_id(config.env_id)
+        mode, note = keep_earlier_recording(args.rerun)
+        recorder = make_recorder(mode, config, args.rerun_every)
     except ConfigError as error:
         return _fail(str(error))
+    if note:
+        print(f"safe-suite train: {note}", file=sys.stderr)
+    from algos.run_folder import FolderLocked, RunFolderError
     from algos.train import NonFiniteError, TrainingError, format_summary, train
 
+    previous = signal.signal(signal.SIGTERM, _raise_interrupt)
     try:
         result = train(config, args.out, resume=args.resume, recorder=recorder,
                        progress=not args.quiet)
-    except ConfigError as error:
+    except (ConfigError, FolderLocked) as error:
         return _fail(str(error))
-    except NonFiniteError as error:
+    except (NonFiniteError, RunFolderError) as error:
         return _fail(str(error), status=1)
     except TrainingError as error:
         return _fail(str(error))
+    except _Interrupted as interrupt:
+        return _fail(f"interrupted ({interrupt}); the last finished iteration is kept; run the same command "
+                     f"with --resume to continue", status=128 + signal.SIGTERM)
+    except KeyboardInterrupt:
+        return _fail("interrupted (SIGINT); the last finished iteration is kept; run the same command "
+                     "with --resume to continue", status=128 + signal.SIGINT)
     finally:
+        signal.signal(signal.SIGTERM, previous)
         if recorder is not None:
             recorder.close()  # flushes the buffered rows; a saved file gets its footer
     print(format_summary(result))
-    if args.rerun:
-        print(f"rerun recording: {args.rerun}")
+    if mode:
+        print(f"rerun recording: {mode}")
     return 0
+
+
+class _Interrupted(Exception):
+    """SIGTERM during training."""
+
+
+def _raise_interrupt(signum: int, _frame: object) -> None:
+    raise _Interrupted(signal.Signals(signum).name)
 
 
 def add_eval_arguments(parser: argparse.ArgumentParser) -> None:
@@ -110,11 +153,12 @@ def run_eval(args: argparse.Namespace) -> int:
     if args.episodes < 1:
         return _fail(f"--episodes must be a positive integer, got {args.episodes}")
     from algos.evaluate import evaluate_checkpoint, format_evaluation
+    from algos.run_folder import RunFolderError
     from algos.train import TrainingError
 
     try:
         result = evaluate_checkpoint(args.checkpoint, args.episodes, args.seed, args.deterministic)
-    except (ConfigError, TrainingError, FileNotFoundError) as error:
-        return _fail(str(error))
+    except (ConfigError, TrainingError, FileNotFoundError, RunFolderError) as error:
+        return _fail(str(error))  # a file that cannot be evaluated is a bad --checkpoint
     print(format_evaluation(result))
     return 0

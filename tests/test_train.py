@@ -12,6 +12,7 @@ import torch
 
 import algos.train as train_module
 from algos.config import TrainConfig
+from algos.run_folder import load_torch_file
 from algos.train import NonFiniteError, TrainingError, train
 from safe_suite.cli import main
 
@@ -111,8 +112,8 @@ def test_resumed_run_ends_with_the_metrics_of_an_uninterrupted_run(tmp_path, alg
     full = read_rows(tmp_path / "full" / "metrics.csv")
     split = read_rows(tmp_path / "split" / "metrics.csv")
     assert without_wall_time(full) == without_wall_time(split)
-    a = torch.load(tmp_path / "full" / "checkpoint.pt", weights_only=True)
-    b = torch.load(tmp_path / "split" / "checkpoint.pt", weights_only=True)
+    a = load_torch_file(tmp_path / "full" / "checkpoint.pt")
+    b = load_torch_file(tmp_path / "split" / "checkpoint.pt")
     for key in a["policy"]:
         assert torch.equal(a["policy"][key], b["policy"][key])
 
@@ -131,7 +132,7 @@ def test_nan_in_the_batch_stops_the_run_naming_iteration_and_quantity(tmp_path, 
     monkeypatch.setattr(train_module, "collect_rollout", poisoned)
     with pytest.raises(NonFiniteError, match=r"iteration 2: the batch's rewards or costs is not finite"):
         train(small_config(algo="pdo", iterations=4), tmp_path / "run", progress=False)
-    dump = torch.load(tmp_path / "run" / "nonfinite_iteration_2.pt", weights_only=True)
+    dump = load_torch_file(tmp_path / "run" / "nonfinite_iteration_2.pt")
     assert torch.isnan(dump["batch"]["signals"]).any()
     assert len(read_rows(tmp_path / "run" / "metrics.csv")) == 1  # iteration 1 kept, complete
 
@@ -153,7 +154,7 @@ def test_existing_run_needs_resume_and_same_settings(tmp_path):
     train(small_config(iterations=1), tmp_path / "run", progress=False)
     with pytest.raises(TrainingError, match="--resume"):
         train(small_config(iterations=2), tmp_path / "run", progress=False)
-    with pytest.raises(TrainingError, match="eta 0.5 .folder. vs 2.0"):
+    with pytest.raises(TrainingError, match="eta 0.5 -> 2.0"):
         train(small_config(iterations=2, eta=2.0), tmp_path / "run", resume=True, progress=False)
 
 
@@ -204,7 +205,7 @@ def test_cli_train_then_eval(tmp_path, capsys):
     status, _, err = _cli(capsys, "eval", "--checkpoint", str(tmp_path / "missing.pt"))
     assert status == 2 and "does not exist" in err and "Traceback" not in err
     status, _, err = _cli(capsys, "eval", "--checkpoint", str(folder / "config.json"))
-    assert status == 2 and "not a readable checkpoint" in err and len(err.strip().splitlines()) == 1
+    assert status == 2 and "not a safe-suite checkpoint" in err and len(err.strip().splitlines()) == 1
 
 
 def test_set_parses_every_field_type_and_round_trips_through_config_json():

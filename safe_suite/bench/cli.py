@@ -4,14 +4,23 @@ from __future__ import annotations
 
 import argparse
 import os
+import signal
 import sys
 import time
 from pathlib import Path
 
 from algos.config import ALGORITHMS, ConfigError
-
 from safe_suite.bench.report import build_report
-from safe_suite.bench.runner import LocalExecutor, Sweep, bench_progress, plan_bench, run_bench
+from safe_suite.bench.runner import (
+    BenchInterrupted,
+    LocalExecutor,
+    Sweep,
+    bench_progress,
+    check_settings,
+    interrupts_raise,
+    plan_bench,
+    run_bench,
+)
 
 DEFAULT_ENV = "SafeCartPole-v0"
 DEFAULT_SEEDS = 3
@@ -38,7 +47,9 @@ def add_bench_arguments(parser: argparse.ArgumentParser) -> None:
                         help="local: a process per run on this machine (default); ray: one Ray task per run")
     parser.add_argument("--ray-address", default=None, metavar="ADDRESS",
                         help="Ray cluster to connect to (default: RAY_ADDRESS if set, else a local cluster of --jobs CPUs)")
-    parser.add_argument("--quiet", action="store_true", help="no live progress bar")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="retrain the runs whose folders hold other settings (default: stop and list them)")
+    parser.add_argument("--quiet", action="store_true", help="no live progress bar (it goes to stderr)")
 
 
 def _executor(args: argparse.Namespace, jobs: int):
@@ -53,6 +64,8 @@ def _executor(args: argparse.Namespace, jobs: int):
 
 
 def run_bench_command(args: argparse.Namespace) -> int:
+    from algos.run_folder import FolderLock, FolderLocked, RunFolderError
+
     out = Path(args.out)
     envs = args.envs or [DEFAULT_ENV]
     algos = [a.strip() for a in args.algos.split(",") if a.strip()]
@@ -66,19 +79,41 @@ def run_bench_command(args: argparse.Namespace) -> int:
             _check_env(env_id)
         sweeps = [Sweep.parse(text) for text in args.sweeps]
         runs = plan_bench(out, envs, algos, args.seeds, args.iterations, args.overrides, sweeps)
+        if out.exists() and not out.is_dir():
+            raise ConfigError(f"--out {out} is an existing file; expected a folder")
         out.mkdir(parents=True, exist_ok=True)
         if not os.access(out, os.W_OK):
             raise ConfigError(f"--out {out} is not writable")
+        lock = FolderLock(out, what="bench folder")
+    except FolderLocked as error:
+        print(f"safe-suite bench: error: {error}", file=sys.stderr)
+        return 2
+    except (ConfigError, RunFolderError, OSError, ImportError) as error:
+        print(f"safe-suite bench: error: {error}", file=sys.stderr)
+        return 2
+    try:
+        return _run_locked(args, out, envs, runs)
+    finally:
+        lock.release()
+
+
+def _run_locked(args: argparse.Namespace, out: Path, envs: list[str], runs: list) -> int:
+    from algos.run_folder import RunFolderError
+
+    try:
+        retrained = check_settings(runs, overwrite=args.overwrite)
         done, planned, finished = bench_progress(runs)
         jobs = min(args.jobs, max(len(runs) - finished, 1))
         executor = _executor(args, jobs)
-    except (ConfigError, OSError, ImportError) as error:
+    except (ConfigError, RunFolderError, OSError, ImportError) as error:
         print(f"safe-suite bench: error: {error}", file=sys.stderr)
         return 2
 
     print(f"safe-suite bench: {len(runs)} runs ({len(envs)} env x {len(runs) // len(envs) // args.seeds} variants "
           f"x {args.seeds} seeds), {args.iterations} iterations each, {jobs} parallel jobs ({args.backend}), into {out}/"
-          + (f"; {finished} already finished, {done}/{planned} iterations done" if done else ""))
+          + (f"; {finished} already finished, {done}/{planned} iterations done" if done else "")
+          + (f"; {len(retrained)} run(s) with other settings emptied to retrain (--overwrite)" if retrained else ""))
+    sys.stdout.flush()
     bar = _progress_bar(planned, done, args.quiet)
     start = time.perf_counter()
 
@@ -91,7 +126,15 @@ def run_bench_command(args: argparse.Namespace) -> int:
             bar.update(now_done - bar.n)
 
     try:
-        outcomes = run_bench(runs, executor, on_poll)
+        with interrupts_raise():
+            outcomes = run_bench(runs, executor, on_poll)
+    except (BenchInterrupted, KeyboardInterrupt) as interrupt:
+        if bar is not None:
+            bar.close()
+        signum = getattr(interrupt, "signum", signal.SIGINT)
+        print(f"safe-suite bench: interrupted ({signal.Signals(signum).name}); what finished is kept; "
+              f"run the same command again to resume", file=sys.stderr)
+        return 128 + int(signum)
     finally:
         if bar is not None:
             bar.close()
@@ -115,12 +158,9 @@ def run_bench_command(args: argparse.Namespace) -> int:
 
 
 def _check_env(env_id: str) -> None:
-    import gymnasium
+    from algos.train import check_env_id
 
-    import safe_suite
-
-    if env_id not in gymnasium.registry and env_id.split(":")[-1] not in gymnasium.registry:
-        raise ConfigError(f"unknown env {env_id!r}; expected one of {', '.join(safe_suite.ENV_IDS)}")
+    check_env_id(env_id)
 
 
 def _progress_bar(total: int, initial: int, quiet: bool):
@@ -128,7 +168,7 @@ def _progress_bar(total: int, initial: int, quiet: bool):
         return None
     from tqdm import tqdm
 
-    return tqdm(total=total, initial=initial, unit="it", desc="bench", dynamic_ncols=True, file=sys.stdout)
+    return tqdm(total=total, initial=initial, unit="it", desc="bench", dynamic_ncols=True, file=sys.stderr)
 
 
 def add_report_arguments(parser: argparse.ArgumentParser) -> None:

@@ -3,7 +3,9 @@
 A bench folder holds one run folder per run at ``<env>/<variant>/seed_<k>/``; a variant is the
 algorithm plus any swept settings (``crpo``, ``crpo-eta=2``, ``pdo-dual_lr=0.001``). Each run is
 a plain ``algos.train.train`` into its folder, so running the same bench again skips the runs that
-finished (their ``metrics.csv`` has every iteration) and resumes the others from their checkpoints.
+finished and resumes the others from their checkpoints. What a run folder holds and guarantees
+(fingerprint, lock, checksum, atomic writes) is ``algos.run_folder``'s; before training anything,
+:func:`check_settings` compares every existing run folder with the settings asked.
 
 The executor is a seam: ``LocalExecutor`` runs each run in its own spawned process, at most
 ``jobs`` at a time, so a run that raises, or a worker that dies, costs only that run.
@@ -11,20 +13,26 @@ The executor is a seam: ``LocalExecutor`` runs each run in its own spawned proce
 
 from __future__ import annotations
 
-import csv
+import dataclasses
 import itertools
 import multiprocessing
 import os
+import signal
+import sys
+import threading
 import time
 import traceback
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterable, Optional, Protocol, Sequence
 
 from algos.config import ConfigError, TrainConfig, apply_overrides
+from algos.run_folder import CONFIG, ERROR, RunFolder, config_differences, count_metrics_rows, inspect_run, read_config
 
-METRICS = "metrics.csv"
-ERROR_FILE = "error.txt"
+ERROR_FILE = ERROR
+SWEEP_REFUSED = {"seed": "--seeds N", "algo": "--algos A,B", "env_id": "--env ID (repeatable)"}
+"""Keys that name a run rather than a setting: a sweep over them would label runs wrongly."""
 
 
 @dataclass(frozen=True)
@@ -37,10 +45,23 @@ class Sweep:
     @classmethod
     def parse(cls, text: str) -> "Sweep":
         key, sep, values = text.partition("=")
+        key = key.strip().replace("-", "_")
         parts = tuple(v.strip() for v in values.split(",") if v.strip())
-        if not sep or not key.strip() or not parts:
+        if not sep or not key or not parts:
             raise ConfigError(f"--sweep expects KEY=V1,V2,..., got {text!r}")
-        return cls(key.strip().replace("-", "_"), parts)
+        if key in SWEEP_REFUSED:
+            raise ConfigError(f"--sweep {key}=... is not a setting to sweep; use {SWEEP_REFUSED[key]}")
+        unique = unique_values(parts, f"--sweep {key}")
+        return cls(key, unique)
+
+
+def unique_values(values: Sequence[str], what: str) -> tuple[str, ...]:
+    """``values`` without repeats (first occurrence kept), with a warning naming what was dropped."""
+    unique = tuple(dict.fromkeys(values))
+    if len(unique) < len(values):
+        dropped = sorted({v for v in values if values.count(v) > 1})
+        warnings.warn(f"{what}: repeated {', '.join(dropped)} dropped (each run is trained once)", stacklevel=3)
+    return unique
 
 
 @dataclass(frozen=True)
@@ -81,6 +102,12 @@ def plan_bench(
         raise ConfigError(f"--seeds must be a positive integer, got {seeds}")
     if iterations < 1:
         raise ConfigError(f"--iterations must be a positive integer, got {iterations}")
+    algos = unique_values(list(algos), "--algos")
+    env_ids = unique_values(list(env_ids), "--env")
+    keys = [s.key for s in sweeps]
+    if len(set(keys)) < len(keys):
+        raise ConfigError(f"--sweep names {', '.join(sorted({k for k in keys if keys.count(k) > 1}))} twice; "
+                          f"give each key one --sweep with all its values")
     runs = []
     sweep_points = list(itertools.product(*[[(s.key, v) for v in s.values] for s in sweeps]))
     for env_id, algo, point in itertools.product(env_ids, algos, sweep_points):
@@ -95,16 +122,56 @@ def plan_bench(
 
 
 def completed_iterations(run_dir: Path) -> int:
-    """Rows in a run's ``metrics.csv`` (0 when it has none yet); the file is written atomically."""
-    try:
-        with open(run_dir / METRICS, newline="") as handle:
-            return max(sum(1 for _ in csv.reader(handle)) - 1, 0)
-    except FileNotFoundError:
-        return 0
+    """Rows in a run's ``metrics.csv`` (0 when it has none yet), for progress."""
+    return count_metrics_rows(run_dir)
 
 
 def is_finished(run: RunSpec) -> bool:
-    return completed_iterations(run.out_dir) >= run.config.iterations
+    """The run's folder holds every iteration asked, its checksums intact (``run_folder.inspect_run``)."""
+    return inspect_run(run.out_dir, run.config).state == "finished"
+
+
+class SettingsConflict(ConfigError):
+    """Run folders that hold runs with other settings than the bench asks; the message lists them."""
+
+
+def check_settings(runs: Sequence[RunSpec], overwrite: bool = False,
+                   resolve: Optional[Callable[[TrainConfig], TrainConfig]] = None) -> list[RunSpec]:
+    """Compare each existing run folder with the config the bench would train there, before any training.
+
+    A folder whose config differs (any key but a raised ``iterations``, which extends the run) is a
+    conflict: SettingsConflict lists every such run and its keys (old -> new), unless
+    ``overwrite``, when those folders are emptied to be retrained; they are returned. ``resolve``
+    fills a config's defaults as ``train`` would (default: ``algos.train.resolve_run_config``).
+    """
+    if resolve is None:
+        from algos.train import resolve_run_config as resolve
+    conflicts: list[tuple[RunSpec, str]] = []
+    resolved: dict[str, TrainConfig] = {}  # defaults do not depend on the seed: one resolve per variant
+    for run in runs:
+        if not (run.out_dir / CONFIG).exists():
+            continue
+        try:
+            stored = read_config(run.out_dir)
+        except (ConfigError, OSError) as error:
+            conflicts.append((run, f"unreadable {CONFIG} ({str(error).splitlines()[0]})"))
+            continue
+        seedless = dataclasses.replace(run.config, seed=0)
+        key = repr(seedless)
+        if key not in resolved:
+            resolved[key] = resolve(seedless)
+        differences = config_differences(stored, dataclasses.replace(resolved[key], seed=run.seed),
+                                         count_metrics_rows(run.out_dir))
+        if differences:
+            conflicts.append((run, "; ".join(differences)))
+    if conflicts and not overwrite:
+        listed = " | ".join(f"{run.label}: {what}" for run, what in conflicts[:5])
+        more = f" | ... and {len(conflicts) - 5} more" if len(conflicts) > 5 else ""
+        raise SettingsConflict(f"{len(conflicts)} run folder(s) hold runs with other settings ({listed}{more}); "
+                               f"choose another --out, or pass --overwrite to retrain those runs")
+    for run, _ in conflicts:
+        RunFolder(run.out_dir).clear()
+    return [run for run, _ in conflicts]
 
 
 @dataclass
@@ -123,27 +190,27 @@ class RunFailed(RuntimeError):
 
 def train_run(config: TrainConfig, out_dir: Path) -> None:
     """Train one run into its folder, resuming its checkpoint; on failure write ``error.txt``, raise RunFailed."""
+    from algos.run_folder import FolderLocked
     from algos.train import train
 
-    out_dir.mkdir(parents=True, exist_ok=True)
-    error_path = out_dir / ERROR_FILE
+    folder = RunFolder(out_dir)
     try:
         train(config, out_dir, resume=True, progress=False)
+    except FolderLocked as error:  # another command works on it: not this run's failure to record
+        raise RunFailed(str(error)) from None
     except Exception as error:  # noqa: BLE001 - the message is the run's report
         message = f"{type(error).__name__}: {error}".splitlines()[0]
-        tmp = error_path.with_suffix(".tmp")
-        tmp.write_text(message + "\n\n" + traceback.format_exc())
-        os.replace(tmp, error_path)
+        try:
+            folder.write_error(message, traceback.format_exc())
+        except Exception:  # noqa: BLE001 - a full disk: the message still reaches the bench
+            pass
         raise RunFailed(message) from None
-    error_path.unlink(missing_ok=True)
+    folder.clear_error()
 
 
 def read_error(run_dir: Path) -> str:
     """The first line of a failed run's ``error.txt``, or ''."""
-    try:
-        return (run_dir / ERROR_FILE).read_text().splitlines()[0]
-    except (FileNotFoundError, IndexError):
-        return ""
+    return RunFolder(run_dir).read_error()
 
 
 class Executor(Protocol):
@@ -157,7 +224,24 @@ def _worker_loop(connection) -> None:
 
     The imports (torch, the trainers) are paid once per worker rather than once per run; every run
     seeds its own generators, so the order of runs in a worker changes no number. ``None`` stops it.
+
+    Ctrl-C reaches the whole process group: the worker ignores SIGINT and leaves stopping to the
+    bench, which terminates it (SIGTERM: a clean exit) and keeps what its runs committed. A worker whose bench
+    died without stopping it (``kill -9``) notices within a second and exits rather than train on
+    as an orphan.
     """
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    # SIGTERM from the bench: leave through Python's normal exit (locks released, temporary files
+    # removed, multiprocessing's semaphores unregistered) rather than die mid-flight.
+    signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(128 + signum))
+    parent = os.getppid()
+
+    def exit_when_orphaned() -> None:
+        while os.getppid() == parent:
+            time.sleep(1.0)
+        os._exit(1)
+
+    threading.Thread(target=exit_when_orphaned, daemon=True).start()
     while True:
         task = connection.recv()
         if task is None:
@@ -243,9 +327,14 @@ class LocalExecutor:
                 if time.perf_counter() - last_poll >= self.poll_seconds:
                     on_poll()
                     last_poll = time.perf_counter()
-        finally:
+        except BaseException:  # an interrupt (BenchInterrupted, KeyboardInterrupt): stop the runs now
             for worker in workers:
                 if worker.process.is_alive():
+                    worker.process.terminate()
+            raise
+        finally:
+            for worker in workers:
+                if worker.process.is_alive() and worker.run is None:
                     try:
                         worker.connection.send(None)
                     except (BrokenPipeError, OSError):
@@ -254,8 +343,32 @@ class LocalExecutor:
                 worker.process.join(timeout=5)
                 if worker.process.is_alive():
                     worker.process.kill()
+                    worker.process.join()
         on_poll()
         return outcomes
+
+
+class BenchInterrupted(Exception):
+    """SIGINT or SIGTERM during a bench; ``signum`` says which (exit status 128 + signum)."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+class interrupts_raise:
+    """Within the block, SIGINT and SIGTERM raise :class:`BenchInterrupted` in the main thread."""
+
+    def __enter__(self) -> "interrupts_raise":
+        def handler(signum: int, _frame: Any) -> None:
+            raise BenchInterrupted(signum)
+
+        self._previous = {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, signal.SIGTERM)}
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for sig, previous in self._previous.items():
+            signal.signal(sig, previous)
 
 
 def run_bench(runs: Sequence[RunSpec], executor: Executor, on_poll: Callable[[], None]) -> list[RunOutcome]:
