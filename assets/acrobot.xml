@@ -16,6 +16,10 @@
     <flag contact="disable" constraint="disable"/>
   </option>
 
+  <!-- MjData's arena (contacts, constraints, stack) defaults to ~13 MB per MjData; these tasks have
+       neither contacts nor constraints and use < 1 KB of stack (data.maxuse_arena) -->
+  <size memory="64K"/>
+
   <visual>
     <global offwidth="1280" offheight="720"/>
     <headlight ambient="0.4 0.4 0.4" diffuse="0.6 0.6 0.6" specular="0.1 0.1 0.1"/>
@@ -31,7 +35,9 @@
     <material name="link2" rgba="0.85 0.6 0.25 1"/>
     <material name="goal" rgba="0.1 0.7 0.2 0.5"/>
     <material name="frame" rgba="0.35 0.35 0.4 1"/>
-    <texture name="sky" type="skybox" builtin="gradient" rgb1="0.55 0.7 0.9" rgb2="0.95 0.97 1" width="512" height="512"/>
+    <!-- builtin textures are generated at compile time and stored in the model: a smooth gradient
+         needs few texels (6 faces x 32 x 32 x 3 B = 18 KB; 512 x 512 was 4.7 MB per model) -->
+    <texture name="sky" type="skybox" builtin="gradient" rgb1="0.55 0.7 0.9" rgb2="0.95 0.97 1" width="32" height="32"/>
   </asset>
 
   <worldbody>

@@ -19,6 +19,10 @@
     <flag contact="disable" constraint="disable"/>
   </option>
 
+  <!-- MjData's arena (contacts, constraints, stack) defaults to ~13 MB per MjData; these tasks have
+       neither contacts nor constraints and use < 1 KB of stack (data.maxuse_arena) -->
+  <size memory="64K"/>
+
   <visual>
     <global offwidth="1280" offheight="720"/>
     <headlight ambient="0.4 0.4 0.4" diffuse="0.6 0.6 0.6" specular="0.1 0.1 0.1"/>
@@ -30,14 +34,17 @@
   </default>
 
   <asset>
+    <!-- 2 x 2 checks on 64 x 64 texels (12 KB), drawn 8 x 8 times over the floor -->
     <texture name="grid" type="2d" builtin="checker" rgb1="0.92 0.92 0.92" rgb2="0.85 0.85 0.85"
-             width="256" height="256"/>
+             width="64" height="64"/>
     <material name="grid" texture="grid" texrepeat="8 8"/>
     <material name="rail" rgba="0.35 0.35 0.4 1"/>
     <material name="cart" rgba="0.2 0.45 0.8 1"/>
     <material name="pole" rgba="0.85 0.6 0.25 1"/>
     <material name="zone" rgba="0.9 0.1 0.1 0.3"/>
-    <texture name="sky" type="skybox" builtin="gradient" rgb1="0.55 0.7 0.9" rgb2="0.95 0.97 1" width="512" height="512"/>
+    <!-- builtin textures are generated at compile time and stored in the model: a smooth gradient
+         needs few texels (6 faces x 32 x 32 x 3 B = 18 KB; 512 x 512 was 4.7 MB per model) -->
+    <texture name="sky" type="skybox" builtin="gradient" rgb1="0.55 0.7 0.9" rgb2="0.95 0.97 1" width="32" height="32"/>
   </asset>
 
   <worldbody>

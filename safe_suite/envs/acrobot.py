@@ -129,7 +129,9 @@ class SafeAcrobotEnv(SafeMujocoEnv):
     ``SafeAcrobotContinuous-v0``: ``Box(-1, 1, (1,), float32)``, torque = action N m. Finite
     actions outside [-1, 1] are clipped to [-1, 1], as the actuator's ctrlrange clamps them. A
     discrete action that is not an integer in range, an action of the wrong shape, or a non-finite
-    action raises ``ValueError``; nothing is cast silently.
+    action raises ``ValueError``; nothing is cast silently:
+    complex numbers, strings, None and booleans (``True`` included, although Python's ``bool`` is
+    an ``int``) are rejected too.
 
     ## Observation Space
 

@@ -1,4 +1,5 @@
-"""Plumbing shared by the tasks: model loading, action checks, cost limits, state access, rendering.
+"""Plumbing shared by the tasks: model loading, action checks, cost limits, state access, rendering,
+copying (``copy.deepcopy`` and pickle).
 
 The tasks themselves (constants, reward, costs, docstrings) live in ``cartpole.py`` and
 ``acrobot.py``; the physics lives in the MJCF models under ``assets/``. Nothing here imports torch
@@ -40,6 +41,46 @@ def load_model(filename: str) -> mujoco.MjModel:
     return mujoco.MjModel.from_xml_path(str(asset_path(filename)))
 
 
+# dtype kinds (``numpy.dtype.kind``) of real numbers: float, signed and unsigned integer. Bool ("b"),
+# complex ("c"), strings ("U", "S") and objects ("O") are not actions or states.
+REAL_KINDS = "fiu"
+_REPR_LIMIT = 200  # characters of a bad input quoted in an error message
+
+
+def one_line_repr(value: Any) -> str:
+    """``repr(value)`` on one line and at most ~200 characters, for error messages.
+
+    A 2-D array's repr spans several lines; an error message must stay one line.
+    """
+    text = " ".join(repr(value).split())
+    return text if len(text) <= _REPR_LIMIT else text[: _REPR_LIMIT - 3] + "..."
+
+
+def finite_state_array(name: str, value: Any, shape: tuple[int, ...]) -> np.ndarray:
+    """``value`` as a float64 array of ``shape`` with finite entries, or a one-line ValueError.
+
+    ``name`` ("qpos", "qvel") names the input in the message. Booleans, complex numbers and
+    strings are rejected rather than cast.
+    """
+    try:
+        array = np.asarray(value)
+    except (TypeError, ValueError):  # ragged nested sequences
+        array = np.asarray(None)
+    if array.dtype.kind not in REAL_KINDS:
+        raise ValueError(
+            f"set_state got {name}={one_line_repr(value)} of dtype {array.dtype}; "
+            f"expected finite real numbers of shape {shape}"
+        )
+    if array.shape != shape:
+        raise ValueError(f"set_state got {name} of shape {array.shape}; expected shape {shape}")
+    array = array.astype(np.float64)
+    if not np.isfinite(array).all():
+        raise ValueError(
+            f"set_state got non-finite {name}={one_line_repr(value)}; expected finite values (no NaN or inf)"
+        )
+    return array
+
+
 def validate_cost_limits(
     cost_limits: Sequence[float] | np.ndarray | None,
     cost_names: tuple[str, ...],
@@ -72,7 +113,12 @@ class SafeMujocoEnv(gymnasium.Env):
 
     A subclass names its model, its costs and the controls of its discrete actions, and writes
     ``reset`` / ``step`` (kept flat for speed: they run on every experiment's hot path). This class
-    provides the spaces, the action checks, ``cost_limits``, ``set_state`` and rendering.
+    provides the spaces, the action checks, ``cost_limits``, ``set_state``, rendering and copying.
+
+    Copies (``copy.deepcopy``, ``pickle``) hold their own model and MjData and the random generator's
+    state, so a copy steps exactly as the original would and independently of it. The cached views
+    into MjData (``_DATA_VIEWS``) are rebuilt on the copy's MjData, and a copy starts without a
+    renderer (it makes its own on the first ``render()``).
     """
 
     MODEL_FILE: ClassVar[str]
@@ -81,6 +127,8 @@ class SafeMujocoEnv(gymnasium.Env):
     DISCRETE_CONTROLS: ClassVar[tuple[float, ...]]
     """Actuator control (in [-1, 1]) of each discrete action."""
     DEFAULT_CAMERA: ClassVar[str]
+    _DATA_VIEWS: ClassVar[tuple[str, ...]] = ("qpos", "qvel", "ctrl")
+    """MjData fields cached as ``self._<field>``; a subclass that caches more lists them here."""
     observation_space: spaces.Box
 
     metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"], "render_fps": 50}
@@ -111,10 +159,30 @@ class SafeMujocoEnv(gymnasium.Env):
         else:
             self.action_space = spaces.Discrete(len(self.DISCRETE_CONTROLS))
         self._renderer: mujoco.Renderer | None = None
-        # Views into MjData, made once: reading ``data.qpos`` builds a new view on every access.
-        self._qpos = self.data.qpos
-        self._qvel = self.data.qvel
-        self._ctrl = self.data.ctrl
+        self._render_data: mujoco.MjData | None = None
+        self._bind_views()
+
+    def _bind_views(self) -> None:
+        """Cache views into MjData (``self._qpos`` ...): reading ``data.qpos`` builds a new view on every access."""
+        for field in self._DATA_VIEWS:
+            setattr(self, f"_{field}", getattr(self.data, field))
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        # The views would be copied as plain arrays, detached from the copy's MjData (a copy that
+        # no longer moves); the renderer holds an OpenGL context. Both are rebuilt on the copy.
+        for field in self._DATA_VIEWS:
+            state.pop(f"_{field}", None)
+        state["_renderer"] = state["_render_data"] = None
+        # MjData carries its model; restoring self.model from it keeps the copy's env and MjData on
+        # one model (pickled separately, they would come back as two).
+        del state["model"]
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self.model = self.data.model
+        self._bind_views()
 
     @property
     def cost_names(self) -> tuple[str, ...]:
@@ -125,21 +193,32 @@ class SafeMujocoEnv(gymnasium.Env):
         """Check ``action`` against the action space and return the actuator control in [-1, 1].
 
         Raises ValueError, naming the action and the space, for a discrete action that is not an
-        integer in range, a Box action of the wrong shape, or a non-finite Box action. Finite Box
-        actions outside [-1, 1] are clipped, as MuJoCo's ctrlrange clamps them.
+        integer in range, a Box action that is not a real (float or integer) array of shape (1,), or
+        a non-finite Box action. Nothing is cast: complex numbers, strings, None and booleans are
+        rejected. Booleans are rejected although Python's ``bool`` is an ``int`` (and Gymnasium's
+        ``Discrete.contains(True)`` holds): a bool action is almost always a comparison passed where
+        an index was meant, and ``numpy.bool_`` is no integer either, so the single and the vector
+        env treat both alike. Finite Box actions outside [-1, 1] are clipped, as MuJoCo's ctrlrange
+        clamps them.
         """
         if not self.continuous:
             try:
+                if action.__class__ is bool:
+                    raise TypeError
                 index = operator.index(action)
             except TypeError:
-                raise ValueError(self._bad_action(action, "an integer")) from None
+                raise ValueError(self._bad_action(action, "an integer (not a bool)")) from None
             if 0 <= index < len(self.DISCRETE_CONTROLS):
                 return self.DISCRETE_CONTROLS[index]
             raise ValueError(self._bad_action(action, f"an integer in [0, {len(self.DISCRETE_CONTROLS) - 1}]"))
         try:
-            array = np.asarray(action, dtype=np.float64)
-        except (TypeError, ValueError):
+            array = np.asarray(action)
+        except (TypeError, ValueError):  # ragged nested sequences
             raise ValueError(self._bad_action(action, "a float array of shape (1,)")) from None
+        # A dtype-kind check, not a cast: np.asarray(..., dtype=float64) turns "1" into 1.0 and
+        # drops a complex action's imaginary part.
+        if array.dtype.kind not in REAL_KINDS:
+            raise ValueError(self._bad_action(action, f"a float array of shape (1,), got dtype {array.dtype}"))
         if array.shape != (1,):
             raise ValueError(self._bad_action(action, f"shape (1,), got shape {array.shape}"))
         value = float(array[0])
@@ -148,17 +227,16 @@ class SafeMujocoEnv(gymnasium.Env):
         return -1.0 if value < -1.0 else (1.0 if value > 1.0 else value)
 
     def _bad_action(self, action: Any, expected: str) -> str:
-        return f"action {action!r} is not in the action space {self.action_space}: expected {expected}"
+        return f"action {one_line_repr(action)} is not in the action space {self.action_space}: expected {expected}"
 
     def set_state(self, qpos: Sequence[float], qvel: Sequence[float]) -> None:
-        """Set the physical state (joint positions and velocities), as Gymnasium's MuJoCo envs do."""
-        qpos = np.asarray(qpos, dtype=np.float64)
-        qvel = np.asarray(qvel, dtype=np.float64)
-        if qpos.shape != (self.model.nq,) or qvel.shape != (self.model.nv,):
-            raise ValueError(
-                f"set_state got qpos shape {qpos.shape} and qvel shape {qvel.shape}; "
-                f"expected ({self.model.nq},) and ({self.model.nv},)"
-            )
+        """Set the physical state (joint positions and velocities), as Gymnasium's MuJoCo envs do.
+
+        Raises a one-line ValueError naming ``qpos`` or ``qvel`` for a wrong shape, a non-real
+        dtype (bool, complex, string) or a NaN / inf entry.
+        """
+        qpos = finite_state_array("qpos", qpos, (self.model.nq,))
+        qvel = finite_state_array("qvel", qvel, (self.model.nv,))
         self._qpos[:] = qpos
         self._qvel[:] = qvel
         mujoco.mj_forward(self.model, self.data)
@@ -172,13 +250,17 @@ class SafeMujocoEnv(gymnasium.Env):
             return None
         if self._renderer is None:
             self._renderer = mujoco.Renderer(self.model, height=self.height, width=self.width)
-        # Body and geom poses are stale after mj_step; kinematics brings them up to date
-        # without touching the state.
-        mujoco.mj_kinematics(self.model, self.data)
-        self._renderer.update_scene(self.data, camera=self.camera)
+            self._render_data = mujoco.MjData(self.model)
+        assert self._render_data is not None
+        # Poses in MjData are stale after mj_step, and after reset the camera poses are zero (a
+        # frame from inside the scene): mj_kinematics alone does not place cameras. The frame is
+        # computed on a scratch copy, so rendering never changes the derived fields a step reads.
+        mujoco.mj_copyData(self._render_data, self.model, self.data)
+        mujoco.mj_forward(self.model, self._render_data)
+        self._renderer.update_scene(self._render_data, camera=self.camera)
         return self._renderer.render()
 
     def close(self) -> None:
         if self._renderer is not None:
             self._renderer.close()
-            self._renderer = None
+            self._renderer = self._render_data = None

@@ -110,7 +110,9 @@ class SafeCartPoleEnv(SafeMujocoEnv):
     ``SafeCartPoleContinuous-v0``: ``Box(-1, 1, (1,), float32)``, force = 10 N x action.
     Finite actions outside [-1, 1] are clipped to [-1, 1], as the actuator's ctrlrange clamps
     them. A discrete action that is not an integer in range, an action of the wrong shape, or a
-    non-finite action raises ``ValueError``; nothing is cast silently.
+    non-finite action raises ``ValueError``; nothing is cast silently:
+    complex numbers, strings, None and booleans (``True`` included, although Python's ``bool`` is
+    an ``int``) are rejected too.
 
     ## Observation Space
 

@@ -21,7 +21,14 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from safe_suite.envs.acrobot import SafeAcrobotEnv
-from safe_suite.envs.base import SafeMujocoEnv, load_model, validate_cost_limits
+from safe_suite.envs.base import (
+    REAL_KINDS,
+    SafeMujocoEnv,
+    finite_state_array,
+    load_model,
+    one_line_repr,
+    validate_cost_limits,
+)
 from safe_suite.envs.cartpole import SafeCartPoleEnv
 
 
@@ -44,6 +51,13 @@ class SafeVectorEnv(VectorEnv):
 
     Truncation follows Gymnasium's ``TimeLimit``: ``truncated`` is True once an episode has run
     ``max_episode_steps`` steps, whether or not it also terminated.
+
+    Actions are checked as a single env checks them (complex numbers, strings, None and booleans
+    are rejected with a one-line ValueError). ``copy.deepcopy`` and pickle give an env that steps
+    exactly as the original would and independently of it: ``mujoco.batch.Batch`` cannot be
+    pickled, so a copy rebuilds it from the model and the saved state rows (time, qpos, qvel, ctrl,
+    warm start, ...); episode step counts, pending resets and each sub-env's generator travel as
+    they are.
     """
 
     def __init__(
@@ -86,15 +100,37 @@ class SafeVectorEnv(VectorEnv):
         self._discrete_controls = np.array(task.DISCRETE_CONTROLS)
 
         self.model = load_model(task.MODEL_FILE)
-        if nthread is None:
-            nthread = min(os.cpu_count() or 1, self.num_envs)
-        self._batch = mujoco.batch.Batch(self.model, self.num_envs, nthread=nthread)
-        self._qpos = self._batch.bind("qpos")
-        self._qvel = self._batch.bind("qvel")
-        self._ctrl = self._batch.bind("ctrl")
+        self._nthread = min(os.cpu_count() or 1, self.num_envs) if nthread is None else int(nthread)
+        self._build_batch()
         self._elapsed_steps = np.zeros(self.num_envs, dtype=np.int64)
         self._needs_reset = np.zeros(self.num_envs, dtype=bool)
         self._rngs: list[np.random.Generator] | None = None
+
+    def _build_batch(self) -> None:
+        """Make the batch of ``num_envs`` simulations of ``self.model`` and the views into its state rows."""
+        self._batch = mujoco.batch.Batch(self.model, self.num_envs, nthread=self._nthread)
+        self._qpos = self._batch.bind("qpos")
+        self._qvel = self._batch.bind("qvel")
+        self._ctrl = self._batch.bind("ctrl")
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        # The batch (a C object) cannot be pickled and the views point into its rows: keep the
+        # rows (mjSTATE_INTEGRATION: every input the next step reads) and rebuild both.
+        batch = state.pop("_batch")
+        for view in ("_qpos", "_qvel", "_ctrl"):
+            state.pop(view)
+        state["_batch_state"] = None if batch is None else batch.state.copy()
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        batch_state = state.pop("_batch_state")
+        self.__dict__.update(state)
+        self._build_batch()
+        if batch_state is None:  # a closed env stays closed
+            self._batch = None  # type: ignore[assignment]
+        else:
+            self._batch.state[:] = batch_state
 
     def reset(
         self, *, seed: int | Sequence[int | None] | None = None, options: dict[str, Any] | None = None
@@ -127,31 +163,34 @@ class SafeVectorEnv(VectorEnv):
         self._elapsed_steps[ids] = 0
 
     def _controls(self, actions: Any) -> np.ndarray:
-        """Check a batch of actions and return the actuator controls (N,), in [-1, 1]."""
-        array = np.asarray(actions)
+        """Check a batch of actions and return the actuator controls (N,), in [-1, 1].
+
+        Booleans, complex numbers, strings and None are rejected, as a single env rejects them.
+        """
+        try:
+            array = np.asarray(actions)
+        except (TypeError, ValueError):  # ragged nested sequences
+            array = np.asarray(None)
+        kind = array.dtype.kind
         if not self.continuous:
-            if array.shape != (self.num_envs,) or not np.issubdtype(array.dtype, np.integer):
-                raise ValueError(
-                    f"actions {actions!r} are not in the action space {self.action_space}: expected an "
-                    f"integer array of shape ({self.num_envs},), got {array.dtype} of shape {array.shape}"
-                )
+            if array.shape != (self.num_envs,) or kind not in "iu":
+                raise ValueError(self._bad_actions(
+                    actions, f"an integer array of shape ({self.num_envs},), got {array.dtype} of shape {array.shape}"
+                ))
             if array.min() < 0 or array.max() >= len(self._discrete_controls):
-                raise ValueError(
-                    f"actions {actions!r} are not in the action space {self.action_space}: expected "
-                    f"integers in [0, {len(self._discrete_controls) - 1}]"
-                )
+                raise ValueError(self._bad_actions(actions, f"integers in [0, {len(self._discrete_controls) - 1}]"))
             return self._discrete_controls[array]
-        if array.shape != (self.num_envs, 1) or not np.issubdtype(array.dtype, np.number):
-            raise ValueError(
-                f"actions {actions!r} are not in the action space {self.action_space}: expected a float "
-                f"array of shape ({self.num_envs}, 1), got {array.dtype} of shape {array.shape}"
-            )
+        if array.shape != (self.num_envs, 1) or kind not in REAL_KINDS:
+            raise ValueError(self._bad_actions(
+                actions, f"a float array of shape ({self.num_envs}, 1), got {array.dtype} of shape {array.shape}"
+            ))
         if not np.all(np.isfinite(array)):
-            raise ValueError(
-                f"actions {actions!r} are not in the action space {self.action_space}: expected finite values"
-            )
+            raise ValueError(self._bad_actions(actions, "finite values"))
         # Finite actions beyond +-1 are clipped, as the actuator's ctrlrange clamps them.
         return np.clip(array[:, 0].astype(np.float64), -1.0, 1.0)
+
+    def _bad_actions(self, actions: Any, expected: str) -> str:
+        return f"actions {one_line_repr(actions)} are not in the action space {self.action_space}: expected {expected}"
 
     def step(
         self, actions: Any
@@ -193,13 +232,9 @@ class SafeVectorEnv(VectorEnv):
         return obs, rewards, terminated, truncated, info
 
     def set_state(self, qpos: np.ndarray, qvel: np.ndarray) -> None:
-        """Set the physical state of every sub-env: qpos (N, nq), qvel (N, nv)."""
-        qpos, qvel = np.asarray(qpos, dtype=np.float64), np.asarray(qvel, dtype=np.float64)
-        if qpos.shape != self._qpos.shape or qvel.shape != self._qvel.shape:
-            raise ValueError(
-                f"set_state got qpos {qpos.shape} and qvel {qvel.shape}; expected {self._qpos.shape} "
-                f"and {self._qvel.shape}"
-            )
+        """Set the physical state of every sub-env: qpos (N, nq), qvel (N, nv), finite real numbers."""
+        qpos = finite_state_array("qpos", qpos, self._qpos.shape)
+        qvel = finite_state_array("qvel", qvel, self._qvel.shape)
         self._qpos[:] = qpos
         self._qvel[:] = qvel
 
