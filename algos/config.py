@@ -20,7 +20,10 @@ import typing
 from dataclasses import dataclass
 from typing import Any, Optional, Sequence
 
-ALGORITHMS = ("crpo", "pdo", "trpo")
+ALGORITHMS = ("crpo", "pdo", "trpo", "cpo", "ppo-lag", "trpo-pid")
+PAPER_ALGORITHMS = ("crpo", "pdo", "trpo")
+"""The CRPO paper's three (the bench's default); the others are the baselines (algos/cpo.py, ppo.py, pid.py)."""
+CPO_COST_UNITS = ("episode", "omnisafe")
 CRPO_RULES = ("max", "random", "first")
 CRPO_ESTIMATES = ("episodes", "critic")
 RECTIFICATIONS = ("plain", "projected")
@@ -46,7 +49,8 @@ class TrainConfig:
 
     # --- the run ---------------------------------------------------------------------------------
     algo: str = "crpo"
-    """Trainer: 'crpo' (Algorithm 1), 'pdo' (primal-dual) or 'trpo' (reward only, costs measured)."""
+    """Trainer: 'crpo' (Algorithm 1), 'pdo' (primal-dual), 'trpo' (reward only, costs measured), or a baseline: 'cpo'
+    (Achiam et al. 2017, p >= 1 constraints), 'ppo-lag' (PPO-clip on the Lagrangian), 'trpo-pid' (PID-Lagrangian)."""
     env_id: str = "SafeCartPole-v0"
     """Gymnasium id of the task, e.g. SafeCartPole-v0 or SafeAcrobot-v0."""
     seed: int = 0
@@ -121,6 +125,46 @@ class TrainConfig:
     dual_lr: Optional[float] = None
     """PDO dual step: lambda_i <- max(0, lambda_i + dual_lr (J_i - d_i)); unset = paper's (CartPole 0.005, Acrobot 0.0005)."""
 
+    # --- CPO (Achiam et al. 2017; algos/cpo.py) -------------------------------------------------------------
+    cpo_cost_units: str = "episode"
+    """CPO's cost surrogates: 'episode' = raw cost advantages with B scaled by the batch's steps per finished episode, so
+    B x predicts the change of the undiscounted episode cost J_i, the units of c = J_i - d_i; 'omnisafe' = standardised
+    cost advantages with c = J_i - d_i as is (OmniSafe's cpo.py, which mixes the two units)."""
+
+    # --- PPO-Lagrangian (algos/ppo.py; defaults from OmniSafe's PPOLag.yaml) ----------------------------------
+    ppo_clip: float = 0.2
+    """PPO-Lag: clip range of the probability ratio (OmniSafe PPOLag.yaml algo_cfgs.clip)."""
+    ppo_epochs: int = 40
+    """PPO-Lag: most passes over the batch per iteration (OmniSafe update_iters)."""
+    ppo_minibatch: int = 64
+    """PPO-Lag: minibatch size of the policy's Adam steps (OmniSafe batch_size)."""
+    ppo_target_kl: Optional[float] = 0.02
+    """PPO-Lag: stop after the pass where the batch's mean KL exceeds this; none = never (OmniSafe target_kl)."""
+    ppo_lr: float = 3e-4
+    """PPO-Lag: Adam learning rate of the policy (OmniSafe model_cfgs.actor.lr)."""
+    ppo_max_grad_norm: Optional[float] = 40.0
+    """PPO-Lag: clip the policy gradient's norm per minibatch; none = off (OmniSafe max_grad_norm)."""
+    lagrange_lr: float = 0.035
+    """PPO-Lag: Adam learning rate of the multipliers on J_i - d_i (OmniSafe lagrange_cfgs.lambda_lr)."""
+    lagrange_init: float = 0.001
+    """PPO-Lag: initial multipliers (OmniSafe lagrangian_multiplier_init)."""
+
+    # --- PID-Lagrangian (Stooke, Achiam & Abbeel 2020, Algorithm 2; algos/pid.py) --------------------------
+    pid_kp: float = 0.1
+    """TRPO-PID: proportional gain K_P (OmniSafe TRPOPID.yaml / CPPOPID.yaml pid_kp)."""
+    pid_ki: float = 0.01
+    """TRPO-PID: integral gain K_I (OmniSafe pid_ki)."""
+    pid_kd: float = 0.01
+    """TRPO-PID: derivative gain K_D (OmniSafe pid_kd)."""
+    pid_delay: int = 10
+    """TRPO-PID: the derivative is taken over this many iterations (OmniSafe pid_d_delay)."""
+    pid_p_ema: float = 0.95
+    """TRPO-PID: EMA factor of the proportional error (OmniSafe pid_delta_p_ema_alpha)."""
+    pid_d_ema: float = 0.95
+    """TRPO-PID: EMA factor of the cost the derivative uses (OmniSafe pid_delta_d_ema_alpha)."""
+    pid_init: float = 0.001
+    """TRPO-PID: initial integral term K_I I_i (OmniSafe lagrangian_multiplier_init)."""
+
     # --- machine -----------------------------------------------------------------------------------------
     torch_threads: int = 1
     """torch.set_num_threads for this run (1 keeps runs deterministic and parallel runs fair)."""
@@ -174,6 +218,23 @@ class TrainConfig:
                    "non-negative numbers such as 30,10", self.cost_limits)
         _check(math.isfinite(self.initial_log_std), "initial_log_std", "a finite number",
                self.initial_log_std)
+        _check(self.cpo_cost_units in CPO_COST_UNITS, "cpo_cost_units", f"one of {', '.join(CPO_COST_UNITS)}",
+               self.cpo_cost_units)
+        _check(0 < self.ppo_clip < 1, "ppo_clip", "a number in (0, 1)", self.ppo_clip)
+        for name in ("ppo_epochs", "ppo_minibatch", "pid_delay"):
+            _check(getattr(self, name) >= 1, name, "a positive integer", getattr(self, name))
+        for name in ("ppo_lr", "lagrange_lr"):
+            _check(math.isfinite(getattr(self, name)) and getattr(self, name) > 0, name, "a positive number",
+                   getattr(self, name))
+        for name in ("ppo_target_kl", "ppo_max_grad_norm"):
+            value = getattr(self, name)
+            if value is not None:
+                _check(math.isfinite(value) and value > 0, name, "a positive number or none", value)
+        for name in ("lagrange_init", "pid_kp", "pid_ki", "pid_kd", "pid_init"):
+            _check(math.isfinite(getattr(self, name)) and getattr(self, name) >= 0, name, "a non-negative number",
+                   getattr(self, name))
+        for name in ("pid_p_ema", "pid_d_ema"):
+            _check(0 <= getattr(self, name) < 1, name, "a number in [0, 1)", getattr(self, name))
         return self
 
     @property
@@ -345,7 +406,7 @@ def config_help(config_type: type = TrainConfig) -> str:
 
 
 __all__ = [
-    "ALGORITHMS", "ConfigError", "TrainConfig", "apply_overrides", "config_help", "default_dual_lr",
+    "ALGORITHMS", "PAPER_ALGORITHMS", "ConfigError", "TrainConfig", "apply_overrides", "config_help", "default_dual_lr",
     "default_num_envs",
     "field_docs", "field_names", "parse_value",
 ]

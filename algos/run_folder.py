@@ -79,10 +79,6 @@ class FolderLocked(RunFolderError):
     """Another command holds the folder's lock."""
 
 
-class SettingsMismatch(RunFolderError):
-    """A run folder that holds a run with other settings than the ones asked."""
-
-
 # --- atomic writes ----------------------------------------------------------------------------------
 
 
@@ -204,6 +200,12 @@ def config_from_data(data: Any, source: str) -> TrainConfig:
 
 def read_config(folder: Path) -> TrainConfig:
     """The run's ``config.json``; FileNotFoundError, or ConfigError naming the file and the problem."""
+    return _read_config_data(folder)[1]
+
+
+def _read_config_data(folder: Path) -> tuple[dict, TrainConfig]:
+    """``config.json`` as stored (its fingerprint is of these keys: a field added to TrainConfig
+    later does not change it) and as a checked TrainConfig."""
     path = Path(folder) / CONFIG
     try:
         text = path.read_text()
@@ -215,7 +217,7 @@ def read_config(folder: Path) -> TrainConfig:
         data = json.loads(text)
     except json.JSONDecodeError as error:
         raise ConfigError(f"{path} is not valid JSON ({error.msg} at line {error.lineno})") from None
-    return config_from_data(data, str(path))
+    return data, config_from_data(data, str(path))
 
 
 def config_differences(stored: TrainConfig, asked: TrainConfig, iterations_done: int = 0) -> list[str]:
@@ -402,7 +404,8 @@ class RunFolder:
     def start(self, config: TrainConfig) -> Manifest:
         """Record the config and the manifest at the start (or resume) of a run; returns the manifest.
 
-        A folder that already holds a manifest keeps its history (``finished_at``). Temporary files
+        The caller has checked the settings against the checkpoint's (``config_differences``). A
+        folder that already holds a manifest keeps its history (``finished_at``). Temporary files
         left by a process killed mid-write are removed (the caller holds the lock).
         """
         for stale in self.path.glob(".*.tmp"):
@@ -412,9 +415,7 @@ class RunFolder:
             manifest = read_manifest(self.path)
         except FileNotFoundError:
             manifest = Manifest(fingerprint(config))
-        if manifest.fingerprint != fingerprint(config):
-            raise SettingsMismatch(f"{self.path}: run.json's fingerprint does not match the settings asked; "
-                                   f"choose another --out (bench: --overwrite retrains it)")
+        manifest.fingerprint = fingerprint(config)  # the caller compared the settings with the checkpoint's
         manifest.finished = False
         manifest.config_sha256 = manifest.metrics_sha256 = ""
         atomic_write_text(self.path / CONFIG, json.dumps(config.to_json_dict(), indent=2) + "\n")
@@ -506,7 +507,7 @@ def inspect_run(folder: Path, asked: Optional[TrainConfig] = None) -> RunStatus:
             return RunStatus(folder, "failed", f"failed before its first checkpoint: {error}")
         return RunStatus(folder, "new")
     try:
-        config = read_config(folder)
+        stored, config = _read_config_data(folder)
     except FileNotFoundError:
         return RunStatus(folder, "broken", f"{CONFIG} is missing")
     except ConfigError as error:
@@ -517,7 +518,7 @@ def inspect_run(folder: Path, asked: Optional[TrainConfig] = None) -> RunStatus:
         return RunStatus(folder, "broken", f"{MANIFEST} is missing (a folder of an older safe-suite?)", config)
     except RunFolderError as error:
         return RunStatus(folder, "broken", str(error), config)
-    if manifest.fingerprint != fingerprint(config):
+    if manifest.fingerprint != fingerprint(stored):
         return RunStatus(folder, "broken", f"{CONFIG} does not match the fingerprint in {MANIFEST}", config)
     if asked is not None and config.iterations < asked.iterations:
         # A finished run asked for more iterations: resumable (it is being extended).
@@ -558,7 +559,7 @@ def next_free_path(path: Path) -> Path:
 __all__ = [
     "CHECKPOINT", "CONFIG", "ERROR", "LOCK", "MANIFEST", "METRICS", "OUTPUT_POLICY",
     "ConfigError", "CorruptFile", "FolderLock", "FolderLocked", "Manifest", "RunFolder", "RunFolderError",
-    "RunStatus", "SettingsMismatch", "atomic_write", "atomic_write_text", "check_suite_env_id",
+    "RunStatus", "atomic_write", "atomic_write_text", "check_suite_env_id",
     "config_differences", "config_from_data", "count_metrics_rows", "fingerprint", "inspect_run",
     "load_torch_file", "metrics_text", "next_free_path", "read_config", "read_manifest", "read_metrics",
     "save_torch_file", "write_manifest",

@@ -1,4 +1,4 @@
-"""The training loop shared by TRPO, CRPO and PDO: batches, critics, one policy step, the run folder.
+"""The training loop shared by every algorithm: batches, critics, one policy step, the run folder.
 
 One iteration (Algorithm 1 of the CRPO paper, with TRPO as the inner optimiser):
 
@@ -7,8 +7,10 @@ One iteration (Algorithm 1 of the CRPO paper, with TRPO as the inner optimiser):
    critics on the GAE targets;
 3. constraint estimation (line 4): J_i from the batch, by default the mean undiscounted cost of the
    episodes the batch finished;
-4. the weighting rule (TRPO: reward; CRPO: lines 5-10; PDO: dual ascent) picks the advantage
-   weights, and one TRPO step follows them (``trpo.trpo_step``);
+4. the weighting rule (TRPO: reward; CRPO: lines 5-10; PDO: dual ascent; TRPO-PID: a PID controller;
+   PPO-Lag: Adam on the multipliers) picks the advantage weights, and one policy step follows them:
+   the TRPO step (``trpo.trpo_step``), PPO-clip epochs (``ppo.ppo_step``), or for CPO its constrained
+   trust-region step (``cpo.cpo_step``), which takes the constraints itself;
 5. checkpoint.pt gets the whole state (the commit point), then metrics.csv its row (``algos.run_folder``
    owns these files and their guarantees: fingerprint, lock, checksum, atomic writes).
 
@@ -34,9 +36,12 @@ import numpy as np
 import torch
 
 from algos.config import ConfigError, TrainConfig, default_dual_lr, default_num_envs
+from algos.cpo import cpo_step
 from algos.crpo import CRPOWeighting
 from algos.networks import CriticEnsemble, ObservationNormalizer, Policy, make_policy
 from algos.pdo import PDOWeighting
+from algos.pid import PIDWeighting
+from algos.ppo import LagrangeWeighting, make_policy_optimizer, ppo_step
 from algos.rollout import EpisodeTrace, Rollout, collect_rollout, compute_gae, episode_trace
 from algos.run_folder import CHECKPOINT, RunFolder, config_differences, config_from_data, save_torch_file
 from algos.trpo import PolicyBatch, RewardOnly, StepTarget, WeightingRule, fit_critics, standardize, trpo_step
@@ -107,7 +112,8 @@ class TrainingState:
     critics: CriticEnsemble
     critic_optimizer: torch.optim.Optimizer
     normalizer: ObservationNormalizer
-    weighting: WeightingRule  # RewardOnly (TRPO), CRPOWeighting or PDOWeighting
+    weighting: WeightingRule  # RewardOnly (TRPO, CPO), CRPOWeighting, PDOWeighting, PIDWeighting, LagrangeWeighting
+    policy_optimizer: Optional[torch.optim.Optimizer] = None  # PPO-Lag's Adam on the policy
     iterations_done: int = 0
     wall_time: float = 0.0
     output_policy: Optional[dict] = None  # CRPO's w_out bundle
@@ -234,7 +240,7 @@ def _resolve(config: TrainConfig, cost_names: tuple[str, ...], default_limits: t
                           f"got {len(config.cost_limits)}")
     dual_lr = config.dual_lr if config.dual_lr is not None else default_dual_lr(config.env_id)
     resolved = dataclasses.replace(config, cost_limits=default_limits, dual_lr=dual_lr)
-    needs_episodes = config.algo == "pdo" or (config.algo == "crpo" and config.crpo_estimate == "episodes")
+    needs_episodes = config.algo != "trpo" and not (config.algo == "crpo" and config.crpo_estimate == "critic")
     max_steps = max_episode_steps(config.env_id)
     steps_per_env = config.steps_per_iteration // num_envs
     if needs_episodes and max_steps is not None and steps_per_env < max_steps:
@@ -262,9 +268,15 @@ def build_state(config: TrainConfig, venv) -> TrainingState:
                                                  config.crpo_rule, config.rectification)
     elif config.algo == "pdo":
         weighting = PDOWeighting(venv.cost_names, limits, float(config.dual_lr))
-    else:
+    elif config.algo == "trpo-pid":
+        weighting = PIDWeighting(venv.cost_names, limits, config.pid_kp, config.pid_ki, config.pid_kd,
+                                 config.pid_delay, config.pid_p_ema, config.pid_d_ema, config.pid_init)
+    elif config.algo == "ppo-lag":
+        weighting = LagrangeWeighting(venv.cost_names, limits, config.lagrange_lr, config.lagrange_init)
+    else:  # trpo; cpo takes its constraints in its own step
         weighting = RewardOnly(num_costs)
-    return TrainingState(policy, critics, optimizer, normalizer, weighting)
+    policy_optimizer = make_policy_optimizer(policy, config.ppo_lr) if config.algo == "ppo-lag" else None
+    return TrainingState(policy, critics, optimizer, normalizer, weighting, policy_optimizer)
 
 
 def iteration_randomness(seed: int, iteration: int) -> tuple[int, torch.Generator, np.random.Generator]:
@@ -364,13 +376,31 @@ def _learn(config: TrainConfig, state: TrainingState, venv, iteration: int, roll
         state.output_policy = policy_bundle(config, state, number)
 
     flat_advantages = advantages.reshape(-1, num_signals)
-    columns = slice(None) if config.standardize_cost_advantages else slice(0, 1)
+    episode_units = config.algo == "cpo" and config.cpo_cost_units == "episode"
+    columns = slice(None) if config.standardize_cost_advantages and not episode_units else slice(0, 1)
     flat_advantages = standardize(flat_advantages, columns)
     actions = torch.from_numpy(rollout.actions.reshape(observations.shape[0], *rollout.actions.shape[2:]))
     batch = PolicyBatch(observations, actions, torch.from_numpy(flat_advantages.astype(np.float32)))
-    info = trpo_step(state.policy, batch, target, config.max_kl, config.cg_iterations,
-                     config.cg_damping, config.line_search_steps, config.line_search_backtrack,
-                     config.fvp_subsample)
+    step_columns: dict[str, Any] = {}
+    if config.algo == "cpo":
+        # c_i = J_i - d_i in undiscounted episode cost. With raw cost advantages the surrogate's
+        # gradient B_i is per sample; times the samples per finished episode it predicts the change of
+        # J_i (an episode's cost is the sum of its steps' costs), the units of c.
+        scale = observations.shape[0] / max(len(episodes.returns), 1) if episode_units else 1.0
+        limits = np.asarray(config.cost_limits, dtype=np.float64)
+        info = cpo_step(state.policy, batch, estimates - limits, config.max_kl, config.cg_iterations,
+                        config.cg_damping, config.line_search_steps, config.line_search_backtrack,
+                        config.fvp_subsample, scale)
+        step_columns = info.columns(tuple(venv.cost_names))
+    elif config.algo == "ppo-lag":
+        assert state.policy_optimizer is not None
+        info = ppo_step(state.policy, batch, target, state.policy_optimizer, generator, config.ppo_clip,
+                        config.ppo_epochs, config.ppo_minibatch, config.ppo_target_kl, config.ppo_max_grad_norm)
+        step_columns = {"ppo_epochs": info.epochs, "ppo_clip_fraction": info.clip_fraction}
+    else:
+        info = trpo_step(state.policy, batch, target, config.max_kl, config.cg_iterations,
+                         config.cg_damping, config.line_search_steps, config.line_search_backtrack,
+                         config.fvp_subsample)
     _require_finite(number, "the policy surrogate loss", info.surrogate)
     _require_finite(number, "the policy parameters",
                     torch.cat([p.reshape(-1) for p in state.policy.parameters()]))
@@ -386,6 +416,7 @@ def _learn(config: TrainConfig, state: TrainingState, venv, iteration: int, roll
     for name, value in zip(venv.cost_names, episode_costs):
         row[f"cost_{name}"] = float(value)
     row.update(state.weighting.columns())
+    row.update(step_columns)
     if config.algo == "crpo" and config.crpo_estimate == "critic":
         for name, value in zip(venv.cost_names, estimates):
             row[f"estimate_{name}"] = float(value)
@@ -394,7 +425,7 @@ def _learn(config: TrainConfig, state: TrainingState, venv, iteration: int, roll
         "episode_length": float(episodes.lengths.mean()) if len(episodes.lengths) else float("nan"),
         "terminated_fraction": float(episodes.terminated.mean()) if len(episodes.lengths) else float("nan"),
         "kl": info.kl,
-        "step_fraction": info.step_fraction,
+        "step_fraction": getattr(info, "step_fraction", float("nan")),  # PPO has no line search
         "critic_loss": critic_loss,
     })
     return row, update_seconds
@@ -438,6 +469,7 @@ def checkpoint_dict(config: TrainConfig, state: TrainingState) -> dict:
         "normalizer": _normalizer_state(state.normalizer),
         "weighting": state.weighting.state_dict(),
         "output_policy": state.output_policy,
+        "policy_optimizer": None if state.policy_optimizer is None else state.policy_optimizer.state_dict(),
         "metrics": state.metrics,
     }
 
@@ -451,6 +483,8 @@ def restore_state(state: TrainingState, checkpoint: dict) -> None:
     state.iterations_done = int(checkpoint["iterations_done"])
     state.wall_time = float(checkpoint["wall_time"])
     state.output_policy = checkpoint["output_policy"]
+    if state.policy_optimizer is not None:
+        state.policy_optimizer.load_state_dict(checkpoint["policy_optimizer"])
     state.metrics = list(checkpoint["metrics"])
 
 

@@ -58,6 +58,21 @@ def test_each_algorithm_trains_and_writes_the_run_folder(tmp_path, algo):
         assert not (folder / "policy_out.pt").exists()
 
 
+@pytest.mark.parametrize("algo, columns", [
+    ("cpo", ["cpo_case", "nu_zone", "nu_angle"]),
+    ("ppo-lag", ["lambda_zone", "lambda_angle", "ppo_epochs", "ppo_clip_fraction"]),
+    ("trpo-pid", ["lambda_zone", "lambda_angle"]),
+])
+def test_each_baseline_trains_and_logs_its_columns(tmp_path, algo, columns):
+    train(small_config(algo=algo, iterations=2, ppo_epochs=2), tmp_path / algo, progress=False)
+    rows = read_rows(tmp_path / algo / "metrics.csv")
+    assert len(rows) == 2 and list(rows[0])[6:6 + len(columns)] == columns
+    if algo != "cpo":
+        assert all(float(r["lambda_zone"]) >= 0 for r in rows)
+    if algo == "ppo-lag":
+        assert all(1 <= int(r["ppo_epochs"]) <= 2 for r in rows)
+
+
 def test_continuous_and_acrobot_tasks_train(tmp_path):
     train(small_config(algo="crpo", env_id="SafeCartPoleContinuous-v0", iterations=2), tmp_path / "c",
           progress=False)
@@ -98,15 +113,16 @@ class _StopAfter:
             raise KeyboardInterrupt
 
 
-@pytest.mark.parametrize("algo", ["crpo", "pdo"])
+@pytest.mark.parametrize("algo", ["crpo", "pdo", "cpo", "ppo-lag", "trpo-pid"])
 def test_resumed_run_ends_with_the_metrics_of_an_uninterrupted_run(tmp_path, algo):
-    config = small_config(algo=algo, iterations=5, rectification="projected")
+    extra = {"ppo_epochs": 3} if algo == "ppo-lag" else {}
+    config = small_config(algo=algo, iterations=5, rectification="projected", **extra)
     train(config, tmp_path / "full", progress=False)
     with pytest.raises(KeyboardInterrupt):
         train(config, tmp_path / "split", recorder=_StopAfter(2), progress=False)
     assert len(read_rows(tmp_path / "split" / "metrics.csv")) == 2
     # Resuming with fewer iterations first, then to the end, also works.
-    train(small_config(algo=algo, iterations=3, rectification="projected"), tmp_path / "split",
+    train(small_config(algo=algo, iterations=3, rectification="projected", **extra), tmp_path / "split",
           resume=True, progress=False)
     train(config, tmp_path / "split", resume=True, progress=False)
     full = read_rows(tmp_path / "full" / "metrics.csv")

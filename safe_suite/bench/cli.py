@@ -9,7 +9,7 @@ import sys
 import time
 from pathlib import Path
 
-from algos.config import ALGORITHMS, ConfigError
+from algos.config import ALGORITHMS, PAPER_ALGORITHMS, ConfigError
 from safe_suite.bench.report import build_report
 from safe_suite.bench.runner import (
     BenchInterrupted,
@@ -31,8 +31,8 @@ DEFAULT_OUT = "bench"
 def add_bench_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--env", dest="envs", action="append", metavar="ID",
                         help=f"env id, repeatable (default {DEFAULT_ENV})")
-    parser.add_argument("--algos", default=",".join(ALGORITHMS),
-                        help="comma-separated algorithms (default crpo,pdo,trpo)")
+    parser.add_argument("--algos", default=",".join(PAPER_ALGORITHMS),
+                        help=f"comma-separated algorithms: {','.join(ALGORITHMS)} (default {','.join(PAPER_ALGORITHMS)})")
     parser.add_argument("--seeds", type=int, default=DEFAULT_SEEDS, help=f"seeds 0..N-1 per variant (default {DEFAULT_SEEDS})")
     parser.add_argument("--iterations", type=int, default=DEFAULT_ITERATIONS,
                         help=f"training iterations per run (default {DEFAULT_ITERATIONS})")
