@@ -11,6 +11,7 @@ import torch
 
 from algos.config import TrainConfig
 from algos.networks import ObservationNormalizer, Policy, make_policy
+from algos.rollout import env_actions
 from algos.run_folder import CHECKPOINT, OUTPUT_POLICY, CorruptFile, config_from_data, load_torch_file
 from algos.train import make_vector_env
 
@@ -97,8 +98,7 @@ def evaluate_checkpoint(path: str | os.PathLike, episodes: int, seed: int,
             x = torch.from_numpy(normalizer.normalize(obs).astype(np.float32))
             with torch.inference_mode():
                 action = policy.mode(x) if deterministic else policy.sample(x, generator)
-            action = action.numpy().astype(np.int64 if policy.discrete else np.float64)
-            obs, rewards, terminated, truncated, info = venv.step(action)
+            obs, rewards, terminated, truncated, info = venv.step(env_actions(action.numpy(), venv.action_space))
             sums[running, 0] += rewards[running]
             sums[running, 1:] += np.asarray(info["costs"])[running]
             lengths[running] += 1

@@ -19,7 +19,7 @@ only on the policy and the seed of that iteration; this is what makes ``--resume
 
 from __future__ import annotations
 
-from typing import NamedTuple, Optional
+from typing import Any, NamedTuple, Optional
 
 import numpy as np
 import torch
@@ -72,6 +72,18 @@ class EpisodeTrace(NamedTuple):
     terminated: bool
 
 
+def env_actions(actions: np.ndarray, space: Any) -> np.ndarray:
+    """What the env is given for the policy's ``actions``: integers for a Discrete ``space``; for a
+    Box, the Gaussian's samples clipped to it (as Stable-Baselines3 does), since a MuJoCo task clamps
+    its controls but charges the control cost on the action it is given. The batch keeps the
+    unclipped sample: its log-probability is the policy's. ``space`` None: no clipping."""
+    if np.issubdtype(actions.dtype, np.integer):
+        return actions.astype(np.int64)
+    if space is None:
+        return actions.astype(np.float64)
+    return np.clip(actions.astype(np.float64), space.low, space.high)
+
+
 def collect_rollout(venv, policy: Policy, normalizer: ObservationNormalizer, steps_per_env: int,
                     seed: int, generator: torch.Generator) -> Rollout:
     """Run ``steps_per_env`` steps of every sub-env from fresh resets with the current policy."""
@@ -80,6 +92,7 @@ def collect_rollout(venv, policy: Policy, normalizer: ObservationNormalizer, ste
     obs, _ = venv.reset(seed=seed)
     obs_dim = obs.shape[1]
     discrete = policy.discrete
+    space = None if discrete else getattr(venv, "action_space", None)
 
     observations = np.empty((steps_per_env, num_envs, obs_dim), dtype=np.float32)
     raw_observations = np.empty((steps_per_env, num_envs, obs_dim), dtype=np.float64)
@@ -102,8 +115,7 @@ def collect_rollout(venv, policy: Policy, normalizer: ObservationNormalizer, ste
             actions = np.empty((steps_per_env, *action.shape),
                                dtype=np.int64 if discrete else np.float32)
         actions[t] = action
-        env_action = action.astype(np.int64) if discrete else action.astype(np.float64)
-        obs, rewards, terminated, truncated, info = venv.step(env_action)
+        obs, rewards, terminated, truncated, info = venv.step(env_actions(action, space))
 
         signals[t, :, 0] = rewards
         signals[t, :, 1:] = info["costs"]

@@ -154,3 +154,30 @@ def test_collect_rollout_on_safe_cartpole_bootstraps_truncations_only():
     assert rollout.signals[..., 0].min() == 1.0  # reward +1 per step
     assert set(np.unique(rollout.signals[..., 1:])) <= {0.0, 1.0}
     venv.close()
+
+
+def test_box_samples_are_clipped_for_the_env_but_kept_unclipped_in_the_batch():
+    from algos.networks import GaussianPolicy
+    from algos.train import make_vector_env
+
+    class Recording:
+        """The vector env, recording the actions it is given."""
+
+        def __init__(self, venv):
+            self.venv, self.given = venv, []
+
+        def __getattr__(self, name):
+            return getattr(self.venv, name)
+
+        def step(self, actions):
+            self.given.append(np.array(actions))
+            return self.venv.step(actions)
+
+    venv = Recording(make_vector_env("SafeCartPoleContinuous-v0", num_envs=2, cost_limits=None))
+    policy = GaussianPolicy(4, 1, (8,), initial_log_std=1.5)  # std 4.5: most samples leave [-1, 1]
+    rollout = collect_rollout(venv, policy, ObservationNormalizer(4, enabled=False), 50, seed=0,
+                              generator=torch.Generator().manual_seed(0))
+    given = np.stack(venv.given)
+    assert np.abs(rollout.actions).max() > 1.0
+    np.testing.assert_array_equal(given, np.clip(rollout.actions.astype(np.float64), -1.0, 1.0))
+    venv.close()
