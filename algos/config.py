@@ -38,6 +38,56 @@ MAX_NUM_ENVS = 65_536
 # The paper's tuned dual step sizes (Appendix A), used when ``dual_lr`` is left unset.
 PAPER_DUAL_LR = {"SafeCartPole": 0.005, "SafeAcrobot": 0.0005}
 
+VELOCITY_ENV_IDS = ("SafeHopperVelocity-v0", "SafeWalker2dVelocity-v0", "SafeHalfCheetahVelocity-v0",
+                    "SafeSwimmerVelocity-v0", "SafeAntVelocity-v0", "SafeHumanoidVelocity-v0")
+
+
+@dataclass(frozen=True)
+class TaskDefaults:
+    """One row of the defaults table: the settings every run of a task family starts from.
+
+    A run's config is ``TrainConfig``'s defaults, then its family's row, then ``--set``; everything
+    it used lands in its config.json. A value differs from the row it started from only on a
+    measurement, which ``source`` (and the docs it names) gives.
+    """
+
+    family: str
+    env_ids: tuple[str, ...]
+    settings: dict[str, Any]
+    source: str
+
+
+TASK_DEFAULTS: tuple[TaskDefaults, ...] = (
+    TaskDefaults("cartpole", ("SafeCartPole-v0", "SafeCartPoleContinuous-v0"), {"dual_lr": 0.005},
+                 "the paper's settings (Appendix A): (128, 128) policy, TRPO inside, PDO's tuned dual step 0.005"),
+    TaskDefaults("acrobot", ("SafeAcrobot-v0", "SafeAcrobotContinuous-v0"), {"dual_lr": 0.0005},
+                 "the paper's settings (Appendix A); PDO's tuned dual step 0.0005"),
+    TaskDefaults(
+        "velocity", VELOCITY_ENV_IDS,
+        {"steps_per_iteration": 20_000, "hidden_sizes": (64, 64), "gae_lambda": 0.95, "critic_lr": 1e-3,
+         "critic_epochs": 10, "critic_minibatch": 128, "cg_iterations": 15, "eta": 2.0, "dual_lr": 0.05},
+        "OmniSafe 0.5's on-policy defaults (configs/on-policy/*.yaml: 20,000 steps per epoch, (64, 64) actor and "
+        "critics, GAE lambda 0.95, critic lr 1e-3, 10 critic passes of minibatch 128, CG 15 iterations, damping 0.1, "
+        "target KL 0.01, observation normalisation, standardised advantages; OnCRPO's distance 2.0 as eta); PDO's "
+        "dual step 0.05 from the trainers issue's Hopper and HalfCheetah runs (OmniSafe's Lagrangian is Adam with lr "
+        "0.035 instead)"),
+)
+
+
+def task_defaults(env_id: str) -> Optional[TaskDefaults]:
+    """The defaults row of ``env_id``'s family (a ``module:`` prefix is ignored), or None for other ids."""
+    bare = env_id.split(":")[-1]
+    for row in TASK_DEFAULTS:
+        if bare in row.env_ids:
+            return row
+    return None
+
+
+def config_for_task(env_id: str, **fields: Any) -> TrainConfig:
+    """A run config for ``env_id``: TrainConfig's defaults, overridden by the family's row, then ``fields``."""
+    row = task_defaults(env_id)
+    return TrainConfig(**{**(row.settings if row else {}), "env_id": env_id, **fields})
+
 
 class ConfigError(ValueError):
     """A setting that cannot be used; the message says which one and what is expected."""
@@ -123,7 +173,8 @@ class TrainConfig:
 
     # --- PDO ---------------------------------------------------------------------------------------------
     dual_lr: Optional[float] = None
-    """PDO dual step: lambda_i <- max(0, lambda_i + dual_lr (J_i - d_i)); unset = paper's (CartPole 0.005, Acrobot 0.0005)."""
+    """PDO dual step: lambda_i <- max(0, lambda_i + dual_lr (J_i - d_i)); unset = the task family's (CartPole 0.005 and
+    Acrobot 0.0005, the paper's; velocity tasks 0.05)."""
 
     # --- CPO (Achiam et al. 2017; algos/cpo.py) -------------------------------------------------------------
     cpo_cost_units: str = "episode"
@@ -271,7 +322,10 @@ def default_num_envs(steps_per_iteration: int, max_episode_steps: Optional[int])
 
 
 def default_dual_lr(env_id: str) -> float:
-    """The paper's tuned PDO dual step for the env family (0.005 CartPole, 0.0005 Acrobot)."""
+    """PDO's dual step for the env family when ``dual_lr`` is unset (the defaults table's, else 0.001)."""
+    row = task_defaults(env_id)
+    if row is not None and "dual_lr" in row.settings:
+        return float(row.settings["dual_lr"])
     for prefix, lr in PAPER_DUAL_LR.items():
         if env_id.startswith(prefix) or env_id.split(":")[-1].startswith(prefix):
             return lr
@@ -395,6 +449,15 @@ def _from_json(key: str, value: Any, annotation: Any) -> Any:
     raise ConfigError(f"{key} must be {getattr(annotation, '__name__', annotation)}, got {value!r}")
 
 
+def task_defaults_help() -> str:
+    """The defaults table for ``--help``: one line per task family."""
+    lines = []
+    for row in TASK_DEFAULTS:
+        settings = ", ".join(f"{k}={','.join(map(str, v)) if isinstance(v, tuple) else v}" for k, v in row.settings.items())
+        lines.append(f"  {row.family} ({', '.join(row.env_ids)}): {settings}")
+    return "\n".join(lines)
+
+
 def config_help(config_type: type = TrainConfig) -> str:
     """One line per field: name (type, default) and its docstring, for ``--help``."""
     docs = field_docs(config_type)
@@ -406,7 +469,8 @@ def config_help(config_type: type = TrainConfig) -> str:
 
 
 __all__ = [
-    "ALGORITHMS", "PAPER_ALGORITHMS", "ConfigError", "TrainConfig", "apply_overrides", "config_help", "default_dual_lr",
+    "ALGORITHMS", "PAPER_ALGORITHMS", "TASK_DEFAULTS", "ConfigError", "TaskDefaults", "TrainConfig", "apply_overrides",
+    "config_for_task", "config_help", "task_defaults_help", "default_dual_lr", "task_defaults",
     "default_num_envs",
     "field_docs", "field_names", "parse_value",
 ]

@@ -12,13 +12,15 @@ import sys
 from pathlib import Path
 from typing import Optional
 
-from algos.config import ALGORITHMS, ConfigError, TrainConfig, apply_overrides, config_help
+from algos.config import ALGORITHMS, ConfigError, TrainConfig, apply_overrides, config_for_task, config_help, task_defaults_help
 
 
 def add_train_arguments(parser: argparse.ArgumentParser) -> None:
     defaults = TrainConfig()
     parser.formatter_class = argparse.RawDescriptionHelpFormatter
-    parser.epilog = "settings for --set KEY=VALUE (name = default: meaning):\n" + config_help()
+    parser.epilog = ("settings for --set KEY=VALUE (name = default: meaning):\n" + config_help()
+                     + "\n\neach task family starts from its row of defaults (then --set applies):\n"
+                     + task_defaults_help())
     parser.add_argument("--algo", required=True, choices=ALGORITHMS, help="the trainer")
     parser.add_argument("--env", required=True, metavar="ID", help="env id, e.g. SafeCartPole-v0")
     parser.add_argument("--seed", type=int, default=defaults.seed, help="run seed (default %(default)s)")
@@ -26,8 +28,8 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
                         help="training iterations (one batch and one policy step each)")
     parser.add_argument("--out", required=True, metavar="DIR", help="run folder")
     parser.add_argument("--steps-per-iteration", type=int, default=None, metavar="N",
-                        help=f"env steps per iteration (default {defaults.steps_per_iteration}); "
-                             "same as --set steps_per_iteration=N")
+                        help=f"env steps per iteration (default {defaults.steps_per_iteration}, velocity tasks 20000: "
+                             "the task family's row below); same as --set steps_per_iteration=N")
     parser.add_argument("--set", dest="settings", action="append", default=[], metavar="KEY=VALUE",
                         help="any config field, repeatable (list below)")
     parser.add_argument("--resume", action="store_true",
@@ -41,7 +43,7 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
 
 def build_train_config(args: argparse.Namespace) -> TrainConfig:
     """The run config from parsed arguments; raises ConfigError for a bad value."""
-    config = TrainConfig(algo=args.algo, env_id=args.env, seed=args.seed, iterations=args.iterations)
+    config = config_for_task(args.env, algo=args.algo, seed=args.seed, iterations=args.iterations)
     config = apply_overrides(config, args.settings)
     if args.steps_per_iteration is not None:
         config = apply_overrides(config, [f"steps_per_iteration={args.steps_per_iteration}"])

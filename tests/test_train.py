@@ -5,6 +5,7 @@ Runs are tiny (a few hundred env steps an iteration); convergence is a benchmark
 
 import csv
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -241,3 +242,31 @@ def test_trpo_runs_when_a_batch_finishes_no_episode(tmp_path):
           tmp_path / "run", progress=False)
     row = read_rows(tmp_path / "run" / "metrics.csv")[0]
     assert row["return"] == "nan" and row["episodes"] == "0"
+
+
+def test_the_defaults_table_resolves_per_env_id_and_set_overrides_it():
+    import argparse
+
+    from algos.config import config_for_task, task_defaults
+    from safe_suite.train_cli import add_train_arguments, build_train_config
+
+    parser = argparse.ArgumentParser()
+    add_train_arguments(parser)
+    hopper = build_train_config(parser.parse_args(
+        ["--algo", "pdo", "--env", "SafeHopperVelocity-v0", "--iterations", "1", "--out", "x"]))
+    assert (hopper.steps_per_iteration, hopper.hidden_sizes, hopper.gae_lambda, hopper.eta, hopper.dual_lr) == (
+        20_000, (64, 64), 0.95, 2.0, 0.05)
+    assert task_defaults("safe_suite:SafeAntVelocity-v0").family == "velocity"
+    cartpole = build_train_config(parser.parse_args(
+        ["--algo", "pdo", "--env", "SafeCartPole-v0", "--iterations", "1", "--out", "x"]))
+    assert (cartpole.steps_per_iteration, cartpole.hidden_sizes, cartpole.dual_lr) == (4000, (128, 128), 0.005)
+    assert config_for_task("SafeAcrobot-v0").dual_lr == 0.0005
+    overridden = build_train_config(parser.parse_args(
+        ["--algo", "pdo", "--env", "SafeHopperVelocity-v0", "--iterations", "1", "--out", "x",
+         "--set", "hidden_sizes=32,32", "--set", "dual_lr=0.01", "--steps-per-iteration", "8000"]))
+    assert (overridden.steps_per_iteration, overridden.hidden_sizes, overridden.dual_lr, overridden.eta) == (
+        8000, (32, 32), 0.01, 2.0)
+    from safe_suite.bench.runner import plan_bench
+
+    run = plan_bench(Path("b"), ["SafeHopperVelocity-v0"], ["crpo"], 1, 1, ["critic_lr=0.002"])[0]
+    assert (run.config.steps_per_iteration, run.config.critic_lr, run.config.eta) == (20_000, 0.002, 2.0)

@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterable, Optional, Protocol, Sequence
 
-from algos.config import ConfigError, TrainConfig, apply_overrides
+from algos.config import ConfigError, TrainConfig, apply_overrides, config_for_task
 from algos.run_folder import CONFIG, ERROR, RunFolder, config_differences, count_metrics_rows, inspect_run, read_config
 
 ERROR_FILE = ERROR
@@ -113,7 +113,7 @@ def plan_bench(
     for env_id, algo, point in itertools.product(env_ids, algos, sweep_points):
         variant = variant_name(algo, point)
         for seed in range(seeds):
-            base = TrainConfig(algo=algo, env_id=env_id, seed=seed, iterations=iterations)
+            base = config_for_task(env_id, algo=algo, seed=seed, iterations=iterations)
             config = apply_overrides(base, [*overrides, *(f"{k}={v}" for k, v in point)])
             config = apply_overrides(config, [f"algo={algo}", f"env_id={env_id}", f"seed={seed}"])
             config.validate()
