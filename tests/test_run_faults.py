@@ -320,6 +320,29 @@ def test_a_signalled_bench_stops_every_worker_and_exits_with_one_line(tmp_path, 
     assert not alive, alive
 
 
+def test_workers_of_a_killed_bench_exit_instead_of_training_on(tmp_path):
+    psutil = pytest.importorskip("psutil")
+    out = tmp_path / "bench"
+    process = subprocess.Popen(
+        [sys.executable, "-m", "safe_suite", "bench", "--algos", "trpo", "--seeds", "1", "--jobs", "1",
+         "--iterations", "200", "--out", str(out), "--set", "steps_per_iteration=400", "--set", "hidden_sizes=16,16",
+         "--quiet"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=REPO, start_new_session=True)
+    deadline = time.monotonic() + 60
+    metrics = out / "SafeCartPole-v0" / "trpo" / "seed_0" / "metrics.csv"
+    while not metrics.exists() and time.monotonic() < deadline:
+        time.sleep(0.2)
+    children = psutil.Process(process.pid).children(recursive=True)
+    process.kill()  # kill -9: no handler runs
+    process.wait()
+    gone, alive = psutil.wait_procs(children, timeout=10)
+    for orphan in alive:
+        orphan.kill()
+    assert children and not alive
+    rows_then = count_rows(out / "SafeCartPole-v0" / "trpo" / "seed_0")
+    time.sleep(1.0)
+    assert count_rows(out / "SafeCartPole-v0" / "trpo" / "seed_0") == rows_then
+
+
 def test_sigterm_of_train_keeps_the_last_iteration_and_exits_143(tmp_path):
     folder = tmp_path / "run"
     process = subprocess.Popen(
