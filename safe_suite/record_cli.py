@@ -43,11 +43,12 @@ class LoadedPolicy(NamedTuple):
 def load_policy(path: str, seed: int, deterministic: bool) -> LoadedPolicy:
     """The policy saved in ``path`` (as ``safe-suite eval`` reads it) acting on single observations.
 
-    Raises FileNotFoundError, or algos' TrainingError / ConfigError, with a message for the user.
+    Raises FileNotFoundError, or algos' TrainingError / ConfigError / RunFolderError, with a message for the user.
     """
     import torch
 
     from algos.evaluate import load_saved_policy
+    from algos.rollout import env_actions
 
     _, config, policy, normalizer = load_saved_policy(path)
     generator = torch.Generator().manual_seed(seed)
@@ -58,7 +59,15 @@ def load_policy(path: str, seed: int, deterministic: bool) -> LoadedPolicy:
             action = policy.mode(x) if deterministic else policy.sample(x, generator)
         if policy.discrete:
             return int(action[0])
-        return action[0].numpy().astype(np.float64)
+        return env_actions(action[0].numpy(), action_space)  # clipped to the Box, as in training
+
+    import gymnasium
+
+    import safe_suite  # noqa: F401  (registers the ids)
+
+    probe = gymnasium.make(config.env_id)
+    action_space = probe.action_space
+    probe.close()
 
     limits = tuple(float(d) for d in config.cost_limits) if config.cost_limits is not None else None
     return LoadedPolicy(config.env_id, limits, choose_action)
@@ -90,12 +99,13 @@ def run(args: argparse.Namespace) -> int:
     if args.checkpoint is not None:
         try:
             from algos.config import ConfigError
+            from algos.run_folder import RunFolderError
             from algos.train import TrainingError
         except ImportError as error:
             return _fail(f"--checkpoint needs the trainers (algos), which cannot be imported: {error}")
         try:
             loaded = load_policy(args.checkpoint, args.seed, args.deterministic)
-        except (FileNotFoundError, TrainingError, ConfigError, KeyError) as error:
+        except (FileNotFoundError, TrainingError, ConfigError, RunFolderError, KeyError) as error:
             return _fail(f"cannot load {args.checkpoint}: {error}")
         if env_id is not None and env_id != loaded.env_id:
             return _fail(f"--env {env_id} differs from the checkpoint's env {loaded.env_id}; "
@@ -109,9 +119,10 @@ def run(args: argparse.Namespace) -> int:
     from safe_suite.recording import default_blueprint, env_recorder, open_recording, record_episodes
 
     policy_name = "random policy" if args.checkpoint is None else f"policy {args.checkpoint}"
+    task = env.unwrapped
+    blueprint = default_blueprint(task.cost_names, task.model, velocity=hasattr(task, "velocity_threshold"))
     try:
-        stream = open_recording(mode, blueprint=default_blueprint(env.unwrapped.cost_names, env.unwrapped.model),
-                                recording_name=f"{env_id} {policy_name}")
+        stream = open_recording(mode, blueprint=blueprint, recording_name=f"{env_id} {policy_name}")
     except RecordingModeError as error:
         return _fail(str(error))
     recorder = env_recorder(stream, env)
@@ -120,9 +131,8 @@ def run(args: argparse.Namespace) -> int:
     finally:
         recorder.close()
         env.close()
-    task = env.unwrapped
     for number, summary in enumerate(summaries):
-        costs = ", ".join(f"{name} {cost:g} (limit {limit:g})"
+        costs = ", ".join(f"cost {name} {cost:g} (limit {limit:g})"
                           for name, cost, limit in zip(task.cost_names, summary.episode_costs, task.cost_limits))
         print(f"episode {number} (reset seed {args.seed + number}): {summary.length} steps, "
               f"return {summary.episode_return:g}, {costs}")

@@ -6,14 +6,17 @@ Layer 1: this module knows the envs and rerun-sdk, never torch or ``algos``. The
 The scene is built from the compiled ``MjModel`` alone, so a new model needs no drawing code:
 every geom becomes the rerun primitive of its type (box, capsule, cylinder, sphere / ellipsoid,
 mesh) in its body's frame, every site a small shape of its type, and each moving body gets one
-pose (``Transform3D``) per state. Planes (the floor) are left to the viewer's ground grid. World geoms whose name starts with
-``zone`` are the forbidden zones and are drawn as translucent red boxes.
+pose (``Transform3D``) per state. In a model with a floating base (the locomotion robots) planes
+are drawn, each as a thin slab whose top face is the plane, and the viewer's grid lies on the
+floor; in a fixed mechanism (CartPole, Acrobot) they are left to the viewer's ground grid
+(:func:`draws_planes`). World geoms whose name starts with ``zone`` are the forbidden zones and are
+drawn as translucent red boxes.
 
 Entity paths (``<name>`` is the MJCF name, ``geom_<id>`` when unnamed)::
 
     world                                   z-up view coordinates
     world/zones/<geom>                      forbidden zones (static)
-    world/geoms/<geom>, world/sites/<site>  the other world geoms and sites: rail, goal line (static)
+    world/geoms/<geom>, world/sites/<site>  the other world geoms and sites: rail, goal line, floor (static)
     world/bodies/<body>                     the body's pose in the world, one row per state
     world/bodies/<body>/geoms/<geom>        its geoms, in the body frame (static)
     world/bodies/<body>/sites/<site>        its sites (e.g. pole_tip, tip)
@@ -22,6 +25,8 @@ Entity paths (``<name>`` is the MJCF name, ``geom_<id>`` when unnamed)::
     episode/reward                          two series per step: the reward and the running return
     episode/cost/<name>                     three series per step: the step's cost (``info["costs"]``),
                                             the running (undiscounted) episode cost and the limit d_i
+    episode/velocity                        velocity tasks: two series per step, ``info["velocity"]``
+                                            and the task's ``velocity_threshold``
     training/return                         per iteration (``metrics.csv``'s ``return``)
     training/cost/<name>, training/cost_limit/<name>
     training/crpo_target                    CRPO's step target: "reward" or the constraint's name
@@ -73,7 +78,12 @@ ZONE_RGBA = (230, 30, 30, 120)  # translucent red
 LIMIT_RGBA = (230, 30, 30, 255)
 COST_RGBA = (150, 150, 150, 255)  # a step's cost: grey
 EPISODE_COST_RGBA = (40, 110, 220, 255)  # the running episode cost: blue
+VELOCITY_RGBA = (40, 110, 220, 255)  # the measured velocity: blue, against the threshold in LIMIT_RGBA
 SITE_MIN_RADIUS = 0.01  # m
+PLANE_THICKNESS = 0.02  # m: a drawn plane is a slab this thick below its surface
+INFINITE_PLANE_HALF_SIZE = 50.0  # m: the half-extent drawn for a plane of size 0 (infinite in MuJoCo)
+GRID_ABOVE_GROUND = 0.002  # m: the viewer's grid lies this far above a drawn floor, not inside its face
+MUJOCO_DEFAULT_RGBA = (0.5, 0.5, 0.5, 1.0)  # a geom's rgba when the MJCF sets none
 
 _SCALARS = rr.Scalars.descriptor_scalars()
 _TRANSLATION = rr.Transform3D.descriptor_translation()
@@ -223,6 +233,32 @@ def _rgba8(rgba: np.ndarray) -> tuple[int, int, int, int]:
     return tuple(int(round(255 * min(max(float(c), 0.0), 1.0))) for c in rgba)  # type: ignore[return-value]
 
 
+def mujoco_rgba(model: mujoco.MjModel, material: int, rgba: np.ndarray) -> tuple[int, int, int, int]:
+    """The colour MuJoCo's renderer gives a geom or site (engine_vis_visualize.c, ``setMaterial``):
+    its own ``rgba`` when the MJCF set one (it differs from the default 0.5 0.5 0.5 1) or it has no
+    material, else its material's. Gymnasium's robots set both a textured white material and a
+    colour, and are drawn in the colour."""
+    if material >= 0 and tuple(float(c) for c in rgba) == MUJOCO_DEFAULT_RGBA:
+        return _rgba8(model.mat_rgba[material])
+    return _rgba8(rgba)
+
+
+def draws_planes(model: mujoco.MjModel) -> bool:
+    """Whether the scene draws the model's planes: when it has a floating base, a root body that
+    translates in more than one direction (a free joint, or two or more slide joints: Gymnasium's
+    planar robots slide in x and z, the Swimmer in x and y). Such a robot travels over its floor,
+    so the floor is drawn; a fixed mechanism (CartPole's cart on its rail, the Acrobot) keeps the
+    viewer's grid."""
+    free, slide = int(mujoco.mjtJoint.mjJNT_FREE), int(mujoco.mjtJoint.mjJNT_SLIDE)
+    for body in range(1, model.nbody):
+        if model.body_parentid[body] != 0:
+            continue
+        kinds = model.jnt_type[model.body_jntadr[body]:model.body_jntadr[body] + model.body_jntnum[body]].tolist()
+        if free in kinds or kinds.count(slide) >= 2:
+            return True
+    return False
+
+
 def _xyzw(wxyz: np.ndarray) -> np.ndarray:
     """MuJoCo's (w, x, y, z) quaternions to rerun's (x, y, z, w); works on (..., 4)."""
     return np.concatenate([wxyz[..., 1:], wxyz[..., :1]], axis=-1)
@@ -237,8 +273,9 @@ def _rotate(wxyz: np.ndarray, vector: np.ndarray) -> np.ndarray:
 def primitive_for(model: mujoco.MjModel, geom_type: int, size: np.ndarray, pos: np.ndarray, quat: np.ndarray,
                   rgba: tuple[int, int, int, int], mesh_id: int = -1) -> Optional[Any]:
     """The rerun archetype drawing one MuJoCo shape of ``geom_type`` (an ``mjtGeom``) placed at
-    ``pos`` / ``quat`` (w, x, y, z) in its body's frame; None for planes (the floor) and for
-    shapes rerun cannot draw (height fields, SDFs)."""
+    ``pos`` / ``quat`` (w, x, y, z) in its body's frame, with the compiled model's ``size``
+    conventions (an MJCF ``fromto`` is already compiled into pos, quat and size); None for shapes
+    rerun cannot draw (height fields, SDFs)."""
     geom = mujoco.mjtGeom
     quaternion = [_xyzw(np.asarray(quat, dtype=np.float64))]
     if geom_type == geom.mjGEOM_BOX:
@@ -260,9 +297,13 @@ def primitive_for(model: mujoco.MjModel, geom_type: int, size: np.ndarray, pos: 
         return rr.Cylinders3D(lengths=[2 * size[1]], radii=[size[0]], centers=[pos], quaternions=quaternion,
                               colors=[rgba], fill_mode="solid")
     if geom_type == geom.mjGEOM_PLANE:
-        # Not drawn: a plane is the floor, often far larger than the task (12 x 8 m under a 5 m
-        # rail), and the 3D view draws its own ground grid.
-        return None
+        # MuJoCo: the plane z = 0 of the geom frame, facing +z, half-extents size[0] x size[1]
+        # (0: infinite). Drawn as a thin slab whose top face is the plane, so that what stands on
+        # the plane stands on the slab.
+        half_sizes = [float(half) if half > 0 else INFINITE_PLANE_HALF_SIZE for half in size[:2]]
+        centre = np.asarray(pos) - _rotate(quat, np.array([0.0, 0.0, PLANE_THICKNESS / 2]))
+        return rr.Boxes3D(half_sizes=[[*half_sizes, PLANE_THICKNESS / 2]], centers=[centre], quaternions=quaternion,
+                          colors=[rgba], fill_mode="solid")
     if geom_type == geom.mjGEOM_MESH and mesh_id >= 0:
         start, count = model.mesh_vertadr[mesh_id], model.mesh_vertnum[mesh_id]
         face_start, face_count = model.mesh_faceadr[mesh_id], model.mesh_facenum[mesh_id]
@@ -272,6 +313,19 @@ def primitive_for(model: mujoco.MjModel, geom_type: int, size: np.ndarray, pos: 
         return rr.Mesh3D(vertex_positions=vertices, triangle_indices=model.mesh_face[face_start:face_start + face_count],
                          albedo_factor=rgba)
     return None  # mjGEOM_HFIELD, mjGEOM_SDF: not drawn either
+
+
+def body_entity_paths(model: mujoco.MjModel) -> list[str]:
+    """Each body's entity path, by body id: ``world``, then ``world/bodies/<name>``."""
+    paths, used = ["world"], {"world"}
+    for body in range(1, model.nbody):
+        name = _entity_name(mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, body) or "", f"body_{body}")
+        path = f"world/bodies/{name}"
+        if path in used:
+            path = f"{path}_{body}"
+        used.add(path)
+        paths.append(path)
+    return paths
 
 
 @dataclass(frozen=True)
@@ -290,29 +344,21 @@ class MujocoScene:
     def __init__(self, model: mujoco.MjModel) -> None:
         self.model = model
         self._data = mujoco.MjData(model)
-        self.body_paths: list[str] = ["world"]
-        used: set[str] = {"world"}
-        for body in range(1, model.nbody):
-            name = _entity_name(mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, body) or "", f"body_{body}")
-            path = f"world/bodies/{name}"
-            if path in used:
-                path = f"{path}_{body}"
-            used.add(path)
-            self.body_paths.append(path)
+        self.body_paths: list[str] = body_entity_paths(model)
         self.items: list[SceneItem] = self._geoms() + self._sites()
 
     def _geoms(self) -> list[SceneItem]:
         model = self.model
         items = []
+        draw_planes = draws_planes(model)
         for geom in range(model.ngeom):
             raw_name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, geom) or ""
             name = _entity_name(raw_name, f"geom_{geom}")
             body = int(model.geom_bodyid[geom])
-            material = int(model.geom_matid[geom])
-            rgba = _rgba8(model.mat_rgba[material] if material >= 0 else model.geom_rgba[geom])
+            if model.geom_type[geom] == mujoco.mjtGeom.mjGEOM_PLANE and not draw_planes:
+                continue
             is_zone = body == 0 and raw_name.startswith(ZONE_PREFIX)
-            if is_zone:
-                rgba = ZONE_RGBA
+            rgba = ZONE_RGBA if is_zone else mujoco_rgba(model, int(model.geom_matid[geom]), model.geom_rgba[geom])
             archetype = primitive_for(model, int(model.geom_type[geom]), model.geom_size[geom], model.geom_pos[geom],
                                       model.geom_quat[geom], rgba, int(model.geom_dataid[geom]))
             if archetype is None:
@@ -334,7 +380,8 @@ class MujocoScene:
             body = int(model.site_bodyid[site])
             size = np.maximum(model.site_size[site], SITE_MIN_RADIUS)
             archetype = primitive_for(model, int(model.site_type[site]), size, model.site_pos[site],
-                                      model.site_quat[site], _rgba8(model.site_rgba[site]))
+                                      model.site_quat[site],
+                                      mujoco_rgba(model, int(model.site_matid[site]), model.site_rgba[site]))
             if archetype is None:
                 continue
             parent = "world" if body == 0 else self.body_paths[body]
@@ -495,14 +542,18 @@ def _vectorised_kinematics(model: mujoco.MjModel, states: np.ndarray) -> tuple[n
 
 
 def qpos_from_observations(env: gymnasium.Env, observations: np.ndarray) -> np.ndarray:
-    """The joint positions (S, nq) behind raw observations (S, obs_dim) of one of the suite's tasks.
+    """The joint positions (S, nq) behind raw observations (S, obs_dim) of one episode of one of
+    the suite's tasks, s_0 .. s_L in order.
 
     Training traces carry observations, not MuJoCo states; a replay needs qpos only (poses follow
     by kinematics). CartPole observes [x, x_dot, theta, theta_dot]; Acrobot observes
-    [cos t1, sin t1, cos t2, sin t2, t1_dot, t2_dot]. A new task adds its line here.
+    [cos t1, sin t1, cos t2, sin t2, t1_dot, t2_dot]; the velocity tasks observe Gymnasium's v4
+    layout, qpos then qvel (then more, for Humanoid), see :func:`_locomotion_qpos`. A new task adds
+    its line here.
     """
     from safe_suite.envs.acrobot import SafeAcrobotEnv
     from safe_suite.envs.cartpole import SafeCartPoleEnv
+    from safe_suite.envs.velocity import SafeVelocityEnv
 
     task = env.unwrapped
     observations = np.asarray(observations, dtype=np.float64)
@@ -510,7 +561,35 @@ def qpos_from_observations(env: gymnasium.Env, observations: np.ndarray) -> np.n
         return observations[:, [0, 2]]
     if isinstance(task, SafeAcrobotEnv):
         return np.arctan2(observations[:, [1, 3]], observations[:, [0, 2]])
+    if isinstance(task, SafeVelocityEnv):
+        return _locomotion_qpos(task, observations)
     raise TypeError(f"no observation -> qpos mapping for {type(task).__name__}; add one to qpos_from_observations")
+
+
+def _locomotion_qpos(task: Any, observations: np.ndarray) -> np.ndarray:
+    """qpos behind a velocity task's observations (Gymnasium's v4 layout): qpos without its first
+    ``robot.excluded_positions`` entries, the root's horizontal position (x for Hopper, Walker2d
+    and HalfCheetah; x and y for Swimmer, Ant and Humanoid), then qvel, whose first entries are
+    those coordinates' velocities (slide joints, or a free joint's world-frame linear velocity).
+
+    With ``exclude_current_positions_from_observation`` (the default) the root's position is not
+    observed, so it is integrated from its observed velocity, trapezoidally from the reset
+    position ``init_qpos`` (the reset noise is unknown): x_{t+1} = x_t + dt (v_t + v_{t+1}) / 2.
+    The replay is then approximate in the root's x and y only (measured on random episodes: 2.5 mm
+    after 63 Walker2d steps, 16 cm after 1,000 HalfCheetah steps covering 4.7 m, the unknown reset
+    noise included; Hopper and Walker2d observe the velocity clipped at 10 m/s); every other
+    coordinate is exact. When the positions are observed, nothing is integrated: exact.
+    """
+    nq = task.model.nq
+    if not task.options["exclude_current_positions_from_observation"]:
+        return observations[:, :nq].copy()
+    excluded = int(task.robot.excluded_positions)
+    qpos = np.empty((len(observations), nq))
+    qpos[:, excluded:] = observations[:, :nq - excluded]
+    root_velocity = observations[:, nq - excluded:nq]  # qvel[:excluded]
+    steps = float(task.dt) * 0.5 * (root_velocity[1:] + root_velocity[:-1])
+    qpos[:, :excluded] = task.init_qpos[:excluded] + np.concatenate([np.zeros((1, excluded)), np.cumsum(steps, axis=0)])
+    return qpos
 
 
 # --- episodes ---------------------------------------------------------------------------------------
@@ -536,11 +615,15 @@ class EpisodeRecorder:
     :meth:`flush`, and on :meth:`close`. Recording a step appends to four buffers; poses, running
     totals, episode totals and columns are computed per send, vectorised. (Sending from a
     background thread was measured slower: the sender and the stepping thread contend for the GIL.)
+
+    With a ``velocity_threshold`` (the velocity tasks), each step also takes the measured velocity
+    (``info["velocity"]``), sent as ``episode/velocity`` against the threshold.
     """
 
     def __init__(self, stream: rr.RecordingStream, scene: MujocoScene, cost_names: Sequence[str],
                  cost_limits: Sequence[float], control_timestep: float, *, episode_timeline: Optional[str] = None,
-                 flush_every_steps: int = DEFAULT_FLUSH_EVERY_STEPS, log_scene: bool = True) -> None:
+                 flush_every_steps: int = DEFAULT_FLUSH_EVERY_STEPS, log_scene: bool = True,
+                 velocity_threshold: Optional[float] = None) -> None:
         self.stream = stream
         self.scene = scene
         self.cost_names = tuple(cost_names)
@@ -551,6 +634,7 @@ class EpisodeRecorder:
         self.control_timestep = float(control_timestep)
         self.episode_timeline = episode_timeline
         self.flush_every_steps = int(flush_every_steps)
+        self.velocity_threshold = None if velocity_threshold is None else float(velocity_threshold)
         self._cost_paths = [_entity_name(name, f"cost_{i}") for i, name in enumerate(self.cost_names)]
         self._num_costs = len(self.cost_names)
         self._nq = scene.model.nq
@@ -575,10 +659,14 @@ class EpisodeRecorder:
         self._actions: list[Any] = []
         self._rewards: list[float] = []  # a list: appending a float costs a third of array.append
         self._cost_values = array.array("d")
+        self._velocities: list[float] = []  # per step, with a velocity_threshold only
 
     def _log_styles(self) -> None:
         log = self.stream.log
         log("episode/reward", rr.SeriesLines(names=["reward", "return (running)"]), static=True)
+        if self.velocity_threshold is not None:
+            log("episode/velocity", rr.SeriesLines(names=["velocity", "velocity threshold"],
+                                                   colors=[VELOCITY_RGBA, LIMIT_RGBA], widths=[2.0, 1.0]), static=True)
         for name, path in zip(self.cost_names, self._cost_paths):
             log(f"episode/cost/{path}", rr.SeriesLines(names=[f"{name} cost", f"{name} episode cost", f"{name} limit"],
                                                        colors=[COST_RGBA, EPISODE_COST_RGBA, LIMIT_RGBA],
@@ -593,9 +681,15 @@ class EpisodeRecorder:
         self._starts.append((len(self._state_values) // self._nq, len(self._rewards), int(number)))
         self._state_values.frombytes(np.asarray(qpos, dtype=np.float64).reshape(self._nq).tobytes())
 
-    def record_step(self, qpos: np.ndarray, action: Any, reward: float, costs: np.ndarray) -> None:
-        """One env step: the state after it (``qpos``, an array, copied), the action, its reward and
-        ``info["costs"]`` (an array, copied)."""
+    def record_step(self, qpos: np.ndarray, action: Any, reward: float, costs: np.ndarray,
+                    velocity: Optional[float] = None) -> None:
+        """One env step: the state after it (``qpos``, an array, copied), the action, its reward,
+        ``info["costs"]`` (an array, copied) and, with a ``velocity_threshold``, ``info["velocity"]``."""
+        if self.velocity_threshold is not None:
+            if velocity is None:
+                raise ValueError("this recorder plots the velocity against its threshold: pass each step's "
+                                 "info['velocity'] as velocity=")
+            self._velocities.append(float(velocity))
         self._state_values.frombytes(np.asarray(qpos, dtype=np.float64).tobytes())
         self._actions.append(action)
         self._rewards.append(reward)
@@ -626,17 +720,22 @@ class EpisodeRecorder:
         between); for ``record_episodes``, which appends the steps itself."""
         num_state_values, num_starts, num_steps, num_cost_values = lengths
         del self._state_values[num_state_values:], self._starts[num_starts:], self._cost_values[num_cost_values:]
-        del self._actions[num_steps:], self._rewards[num_steps:]
+        del self._actions[num_steps:], self._rewards[num_steps:], self._velocities[num_steps:]
 
     def record_episode(self, qpos: np.ndarray, actions: np.ndarray, rewards: np.ndarray, costs: np.ndarray,
-                       number: int) -> None:
+                       number: int, velocities: Optional[np.ndarray] = None) -> None:
         """A whole episode at once, then sent: states (L + 1, nq) from the reset state on, actions
-        (L, ...), rewards (L,), costs (L, p)."""
+        (L, ...), rewards (L,), costs (L, p) and, with a ``velocity_threshold``, velocities (L,)."""
         qpos = np.asarray(qpos, dtype=np.float64)
         length = len(rewards)
         if qpos.shape[0] != length + 1 or len(actions) != length or len(costs) != length:
             raise ValueError(f"an episode of {length} steps needs {length + 1} states and {length} actions and "
                              f"costs; got {qpos.shape[0]}, {len(actions)}, {len(costs)}")
+        if self.velocity_threshold is not None:
+            if velocities is None or len(velocities) != length:
+                raise ValueError(f"this recorder plots the velocity: an episode of {length} steps needs {length} "
+                                 f"velocities, got {'none' if velocities is None else len(velocities)}")
+            self._velocities.extend(np.asarray(velocities, dtype=np.float64).tolist())
         self.start_episode(qpos[0], number)
         self._state_values.frombytes(qpos[1:].tobytes())
         self._actions.extend(np.asarray(actions))
@@ -670,6 +769,8 @@ class EpisodeRecorder:
             raise ValueError(f"recorded {len(self._state_values)} qpos values and {len(self._cost_values)} costs for "
                              f"{num_states} states and {num_steps} steps; each state needs {self._nq} qpos values "
                              f"and each step {num_costs} costs ({', '.join(self.cost_names)})")
+        if self.velocity_threshold is not None and len(self._velocities) != num_steps:
+            raise ValueError(f"recorded {len(self._velocities)} velocities for {num_steps} steps; each step needs one")
         rewards = np.asarray(self._rewards, dtype=np.float64)
         costs = np.frombuffer(self._cost_values, dtype=np.float64).reshape(num_steps, num_costs)
         # The running return and episode costs, restarting where an episode begins.
@@ -734,6 +835,11 @@ class EpisodeRecorder:
             series = np.stack([costs.T, totals.T, np.broadcast_to(self.cost_limits[:, None], costs.T.shape)], axis=-1)
             for i, path in enumerate(self._cost_paths):
                 send(f"episode/cost/{path}", step_indexes, series[i].reshape(-1), one_per_step * 3)
+            if self.velocity_threshold is not None:  # two series in one row: the velocity and the threshold
+                velocity = np.asarray(self._velocities, dtype=np.float64)
+                send("episode/velocity", step_indexes,
+                     np.stack([velocity, np.full(num_steps, self.velocity_threshold)], axis=1).reshape(-1),
+                     one_per_step * 2)
             self._open_return, self._open_costs = float(returns[-1]), totals[-1].copy()
         if self._starts:
             last_start_step = self._starts[-1][1]
@@ -771,12 +877,25 @@ def _running_sums(values: np.ndarray, restarts: np.ndarray, carry: np.ndarray) -
 
 
 def env_recorder(stream: rr.RecordingStream, env: gymnasium.Env, *, episode_timeline: Optional[str] = None,
-                 flush_every_steps: int = DEFAULT_FLUSH_EVERY_STEPS) -> EpisodeRecorder:
-    """An :class:`EpisodeRecorder` for one of the suite's envs (its model, costs, limits, timestep)."""
+                 flush_every_steps: int = DEFAULT_FLUSH_EVERY_STEPS, velocity: bool = True) -> EpisodeRecorder:
+    """An :class:`EpisodeRecorder` for one of the suite's envs (its model, costs, limits, timestep).
+
+    A task with a ``velocity_threshold`` (the velocity tasks) gets ``episode/velocity`` too, unless
+    ``velocity`` is False (training replays, whose traces carry no ``info["velocity"]``).
+    """
     task = env.unwrapped
+    threshold = getattr(task, "velocity_threshold", None) if velocity else None
     return EpisodeRecorder(stream, MujocoScene(task.model), task.cost_names, task.cost_limits,
-                           float(task.model.opt.timestep), episode_timeline=episode_timeline,
-                           flush_every_steps=flush_every_steps)
+                           control_timestep(env), episode_timeline=episode_timeline,
+                           flush_every_steps=flush_every_steps, velocity_threshold=threshold)
+
+
+def control_timestep(env: gymnasium.Env) -> float:
+    """Seconds of simulation per env step: Gymnasium's MuJoCo tasks' ``dt`` (``frame_skip``
+    substeps), else the model's timestep (the suite's CartPole and Acrobot take one step)."""
+    task = env.unwrapped
+    dt = getattr(task, "dt", None)
+    return float(dt) if isinstance(dt, numbers.Real) else float(task.model.opt.timestep)
 
 
 def record_episodes(env: gymnasium.Env, recorder: EpisodeRecorder, episodes: int, seed: int,
@@ -784,16 +903,19 @@ def record_episodes(env: gymnasium.Env, recorder: EpisodeRecorder, episodes: int
     """Run and record ``episodes`` episodes; episode e resets with seed ``seed + e``.
 
     ``choose_action(observation)`` is the policy; without one, actions are drawn uniformly from the
-    action space (seeded with ``seed``). Returns each episode's length, return and costs.
+    action space (seeded with ``seed``). Returns each episode's length, return and costs. A
+    recorder with a ``velocity_threshold`` also takes each step's ``info["velocity"]``.
     """
     if choose_action is None:
         env.action_space.seed(seed)
         sample = env.action_space.sample
         choose_action = lambda observation: sample()  # noqa: E731
-    qpos = env.unwrapped.data.qpos  # MuJoCo's float64 array, updated in place by each step
-    step = env.step
+    step, with_velocity = env.step, recorder.velocity_threshold is not None
     for episode in range(episodes):
         observation, _ = env.reset(seed=seed + episode)
+        # The state comes from the task's MjData, not the observation (the velocity tasks observe
+        # no root x): MuJoCo's float64 array, updated in place by each step.
+        qpos = env.unwrapped.data.qpos
         buffered = recorder._buffer_lengths()
         recorder.start_episode(qpos, episode)
         # recorder.record_step, inlined and without its conversions: the call and the conversions
@@ -801,6 +923,7 @@ def record_episodes(env: gymnasium.Env, recorder: EpisodeRecorder, episodes: int
         # per episode (a send replaces them); the costs' dtype is checked once per episode.
         add_state, add_action = recorder._state_values.frombytes, recorder._actions.append
         add_reward, add_costs = recorder._rewards.append, recorder._cost_values.frombytes
+        add_velocity = recorder._velocities.append
         terminated = truncated = False
         while not (terminated or truncated):
             action = choose_action(observation)
@@ -809,6 +932,8 @@ def record_episodes(env: gymnasium.Env, recorder: EpisodeRecorder, episodes: int
             add_action(action)
             add_reward(reward)
             add_costs(info["costs"].tobytes())
+            if with_velocity:
+                add_velocity(info["velocity"])
         if info["costs"].dtype != np.float64:
             recorder._truncate(buffered)  # the buffer keeps the episodes before this one only
             raise TypeError(f"{env.spec.id if env.spec else type(env.unwrapped).__name__}: info['costs'] must be "
@@ -852,7 +977,8 @@ class TrainingRecorder:
         self.cost_names: tuple[str, ...] = tuple(task.cost_names)
         self.cost_limits = np.asarray(task.cost_limits, dtype=np.float64)
         self._cost_paths = [_entity_name(name, f"cost_{i}") for i, name in enumerate(self.cost_names)]
-        self.episodes = env_recorder(stream, self.env, episode_timeline="iteration")
+        # A trace holds no info["velocity"]: a velocity task's replays show its cost, not its velocity.
+        self.episodes = env_recorder(stream, self.env, episode_timeline="iteration", velocity=False)
         log = stream.log
         log("training/return", rr.SeriesLines(names="return", widths=2.0), static=True)
         for name, path in zip(self.cost_names, self._cost_paths):
@@ -901,29 +1027,59 @@ class TrainingRecorder:
 
 
 def default_eye(model: mujoco.MjModel) -> rrb.EyeControls3D:
-    """The 3D view's starting eye: the model's first fixed camera (in the worldbody) if it has one,
-    as MuJoCo's renderer shows it, else a view from -y onto the model's centre."""
+    """The 3D view's starting eye, as MuJoCo's renderer would show the model: its first fixed
+    camera in the worldbody; else its first camera that tracks a body (``mode="track"`` or
+    ``"trackcom"``, Gymnasium's robots' camera), posed as at ``qpos0``, and the eye then follows
+    that body as MuJoCo's camera does; else a view from -y onto the model's centre."""
     center = np.asarray(model.stat.center, dtype=np.float64)
     world_cameras = np.flatnonzero(model.cam_bodyid == 0) if model.ncam else []
+    tracking = (int(mujoco.mjtCamLight.mjCAMLIGHT_TRACK), int(mujoco.mjtCamLight.mjCAMLIGHT_TRACKCOM))
+    tracking_cameras = [c for c in range(model.ncam) if model.cam_bodyid[c] > 0 and int(model.cam_mode[c]) in tracking]
     if len(world_cameras):
         camera = int(world_cameras[0])
         position = np.array(model.cam_pos[camera])
         forward = _rotate(model.cam_quat[camera], np.array([0.0, 0.0, -1.0]))  # a MuJoCo camera looks along -z
         up = _rotate(model.cam_quat[camera], np.array([0.0, 1.0, 0.0]))
         target = position + forward * float(np.linalg.norm(center - position))
+    elif tracking_cameras:
+        camera = tracking_cameras[0]
+        data = mujoco.MjData(model)
+        mujoco.mj_forward(model, data)  # the camera's world pose at qpos0 (its offset is kept in world axes)
+        position, matrix = np.array(data.cam_xpos[camera]), data.cam_xmat[camera].reshape(3, 3)
+        body_position = np.array(data.xpos[model.cam_bodyid[camera]])
+        forward, up = -matrix[:, 2], matrix[:, 1]
+        target = position + forward * float(forward @ (body_position - position))  # nearest the body
+        tracked = body_entity_paths(model)[int(model.cam_bodyid[camera])]
+        return rrb.EyeControls3D(kind=rrb.Eye3DKind.Orbital, position=position, look_target=target, eye_up=up,
+                                 tracking_entity=tracked)
     else:
         extent = float(model.stat.extent)
         position, target, up = center + np.array([0.0, -2.0 * extent, 0.5 * extent]), center, np.array([0, 0, 1.0])
     return rrb.EyeControls3D(kind=rrb.Eye3DKind.Orbital, position=position, look_target=target, eye_up=up)
 
 
+def ground_grid(model: mujoco.MjModel) -> Optional[rrb.LineGrid3D]:
+    """The viewer's grid laid just above the model's drawn floor (its first plane in the worldbody,
+    :func:`draws_planes`), so that its lines show on the floor and mark the distance a robot
+    covers; None when no floor is drawn (the viewer's default grid at z = 0)."""
+    if not draws_planes(model):
+        return None
+    for geom in range(model.ngeom):
+        if model.geom_bodyid[geom] == 0 and model.geom_type[geom] == mujoco.mjtGeom.mjGEOM_PLANE:
+            normal = _rotate(model.geom_quat[geom], np.array([0.0, 0.0, 1.0]))
+            height = float(normal @ model.geom_pos[geom]) + GRID_ABOVE_GROUND
+            return rrb.LineGrid3D(visible=True, plane=rr.components.Plane3D(normal, height))
+    return None
+
+
 def default_blueprint(cost_names: Sequence[str], model: Optional[mujoco.MjModel] = None,
-                      training: bool = False) -> rrb.Blueprint:
+                      training: bool = False, velocity: bool = False) -> rrb.Blueprint:
     """The 3D scene beside time series: each cost's episode total against its limit, and the return.
 
-    ``model`` sets the starting eye (:func:`default_eye`). With ``training``, a "training" tab
-    comes first: return, each cost against its limit, CRPO's target and PDO's multipliers per
-    iteration; the episode tab then shows the replays.
+    ``model`` sets the starting eye (:func:`default_eye`) and the grid (:func:`ground_grid`).
+    ``velocity`` (a velocity task's episodes) adds the measured velocity against its threshold.
+    With ``training``, a "training" tab comes first: return, each cost against its limit, CRPO's
+    target and PDO's multipliers per iteration; the episode tab then shows the replays.
     """
     paths = [_entity_name(name, f"cost_{i}") for i, name in enumerate(cost_names)]
     episode_views = [
@@ -931,11 +1087,14 @@ def default_blueprint(cost_names: Sequence[str], model: Optional[mujoco.MjModel]
                            contents=[f"episode/cost/{path}"])
         for name, path in zip(cost_names, paths)
     ]
+    if velocity:
+        episode_views.insert(0, rrb.TimeSeriesView(name="velocity vs threshold", contents=["episode/velocity"]))
     episode_views.append(rrb.TimeSeriesView(name="episode return and reward",
                                             contents=["episode/reward"]))
     episode_panel = rrb.Vertical(*episode_views, name="episode")
     scene = rrb.Spatial3DView(origin="world", name="scene",
-                              eye_controls=default_eye(model) if model is not None else None)
+                              eye_controls=default_eye(model) if model is not None else None,
+                              line_grid=ground_grid(model) if model is not None else None)
     if not training:
         return rrb.Blueprint(rrb.Horizontal(scene, episode_panel, column_shares=[3, 2]),
                              rrb.TimePanel(timeline="step"), collapse_panels=True)

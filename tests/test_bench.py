@@ -10,6 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from algos.config import TrainConfig
+from algos.run_folder import RunFolder
 from safe_suite.bench import report
 from safe_suite.cli import main
 
@@ -94,32 +96,42 @@ def test_bad_bench_arguments_exit_2_with_one_line(tmp_path, capsys, extra, fragm
     assert fragment in error and "\n" not in error and "Traceback" not in error
 
 
-def test_report_on_a_folder_without_runs_exits_2(tmp_path, capsys):
-    assert main(["report", str(tmp_path)]) == 2
-    assert "no run folders" in capsys.readouterr().err
+def test_report_on_a_folder_without_runs_exits_1_and_on_a_missing_folder_2(tmp_path, capsys):
+    assert report.report_command(tmp_path) == 1
+    error = capsys.readouterr().err.strip()
+    assert "no run folders" in error and "\n" not in error
+    assert report.report_command(tmp_path / "nowhere") == 2
+    assert "does not exist" in capsys.readouterr().err
 
 
 # --- the summary numbers, on synthetic run folders -------------------------------------------------
 
 
+ENV = "SafeCartPole-v0"  # synthetic runs name a registered env (a config read from a file must)
+
+
 def write_run(folder: Path, env: str, variant: str, seed: int, returns, costs, limits=(30.0, 10.0),
-              **config) -> None:
+              **config) -> Path:
+    """A finished run folder as train writes one (config.json, metrics.csv, run.json), without training."""
     run = folder / env / variant / f"seed_{seed}"
-    run.mkdir(parents=True)
-    (run / "config.json").write_text(json.dumps({"cost_limits": list(limits), **config}))
-    with open(run / "metrics.csv", "w", newline="") as handle:
-        writer = csv.writer(handle)
-        writer.writerow(["iteration", "env_steps", "wall_time", "return", "cost_zone", "cost_angle"])
-        for k, (r, (zone, angle)) in enumerate(zip(returns, costs)):
-            writer.writerow([k + 1, 1000 * (k + 1), 2.0 * (k + 1), r, zone, angle])
+    settings = TrainConfig(algo=variant.split("-", 1)[0], env_id=env, seed=seed, iterations=len(returns),
+                           cost_limits=tuple(limits), **config)
+    rows = [{"iteration": k + 1, "env_steps": 1000 * (k + 1), "wall_time": 2.0 * (k + 1), "return": r,
+             "cost_zone": zone, "cost_angle": angle}
+            for k, (r, (zone, angle)) in enumerate(zip(returns, costs))]
+    run_folder = RunFolder(run)
+    manifest = run_folder.start(settings)
+    run_folder.write_derived(rows, None)
+    run_folder.finish(manifest, settings.iterations)
+    return run
 
 
 def test_summary_matches_a_hand_computation(tmp_path):
     # seed 0: feasible from iteration 13 on (trailing 10-mean of zone <= 30); seed 1 never feasible.
     zone0 = [50.0] * 12 + [20.0] * 18
-    write_run(tmp_path, "E-v0", "crpo", 0, returns=list(range(30)), costs=[(z, 1.0) for z in zone0])
-    write_run(tmp_path, "E-v0", "crpo", 1, returns=[100.0] * 30, costs=[(40.0, 1.0)] * 30)
-    (summary,) = report.summarize(report.load_bench(tmp_path))
+    write_run(tmp_path, ENV, "crpo", 0, returns=list(range(30)), costs=[(z, 1.0) for z in zone0])
+    write_run(tmp_path, ENV, "crpo", 1, returns=[100.0] * 30, costs=[(40.0, 1.0)] * 30)
+    (summary,) = report.summarize(report.load_bench(tmp_path).runs)
     final0, final1 = np.mean(range(20, 30)), 100.0
     assert summary.final_return.mean == pytest.approx((final0 + final1) / 2)
     assert summary.final_return.std == pytest.approx(abs(final0 - final1) / 2)
@@ -135,16 +147,17 @@ def test_summary_matches_a_hand_computation(tmp_path):
 
 def test_a_sweep_figure_takes_the_default_run_and_figure_one_leaves_multi_valued_sweeps_out(tmp_path):
     flat = dict(returns=[1.0] * 3, costs=[(0.0, 0.0)] * 3)
-    write_run(tmp_path, "E-v0", "crpo", 0, eta=0.5, **flat)
-    write_run(tmp_path, "E-v0", "crpo-eta=2", 0, eta=2.0, **flat)
-    write_run(tmp_path, "E-v0", "crpo-eta=10", 0, eta=10.0, **flat)
-    write_run(tmp_path, "E-v0", "crpo-rectification=projected", 0, rectification="projected", **flat)
-    write_run(tmp_path, "E-v0", "trpo", 0, eta=0.5, **flat)
-    figures = report.figure_curves(report.load_bench(tmp_path))
-    assert list(figures["curves_E-v0.png"][1]) == ["crpo", "crpo-rectification=projected", "trpo"]
-    assert list(figures["sweep_E-v0_crpo_eta.png"][1]) == ["eta=10", "eta=2", "eta=0.5 (default)"]
-    # crpo has no rectification key in its (synthetic) config: the one-value sweep stands alone.
-    assert list(figures["sweep_E-v0_crpo_rectification.png"][1]) == ["rectification=projected"]
+    write_run(tmp_path, ENV, "crpo", 0, eta=0.5, **flat)
+    write_run(tmp_path, ENV, "crpo-eta=2", 0, eta=2.0, **flat)
+    write_run(tmp_path, ENV, "crpo-eta=10", 0, eta=10.0, **flat)
+    write_run(tmp_path, ENV, "crpo-rectification=projected", 0, rectification="projected", **flat)
+    write_run(tmp_path, ENV, "trpo", 0, eta=0.5, **flat)
+    figures = report.figure_curves(report.load_bench(tmp_path).runs)
+    assert list(figures[f"curves_{ENV}.png"][1]) == ["crpo", "crpo-rectification=projected", "trpo"]
+    assert list(figures[f"sweep_{ENV}_crpo_eta.png"][1]) == ["eta=10", "eta=2", "eta=0.5 (default)"]
+    # The default run's rectification (plain, from its config.json) joins the one-value sweep.
+    assert list(figures[f"sweep_{ENV}_crpo_rectification.png"][1]) == [
+        "rectification=plain (default)", "rectification=projected"]
 
 
 def test_variant_settings_parse_values_with_minus_signs():
@@ -164,7 +177,7 @@ def test_claims_on_synthetic_runs_match_hand_computed_numbers(tmp_path):
 
     def runs(variant, finals, costs, **config):
         for seed, final in enumerate(finals):
-            write_run(tmp_path, "E-v0", variant, seed, returns=[final] * 12, costs=[costs] * 12, **config)
+            write_run(tmp_path, ENV, variant, seed, returns=[final] * 12, costs=[costs] * 12, **config)
 
     runs("crpo", [100.0, 110.0], (30.0, 10.0), eta=0.5)  # on the limits (30, 10): tracking error 0
     runs("pdo", [90.0, 90.0], (15.0, 5.0), dual_lr=0.005)  # half the limits: tracking error 0.5

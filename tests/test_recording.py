@@ -20,11 +20,17 @@ import safe_suite  # noqa: F401  (registers the ids)
 from safe_suite import record_cli
 from safe_suite.envs import cartpole
 from safe_suite.recording import (
+    INFINITE_PLANE_HALF_SIZE,
+    EpisodeRecorder,
     MujocoScene,
     RecordingModeError,
     TrainingRecorder,
     check_recording_mode,
+    default_blueprint,
+    default_eye,
+    draws_planes,
     env_recorder,
+    ground_grid,
     open_recording,
     open_training_recording,
     qpos_from_observations,
@@ -228,10 +234,11 @@ ALL_GEOM_TYPES_XML = """
 
 
 def test_every_geom_type_of_a_new_model_gets_its_rerun_primitive_without_new_code():
-    """Each shape becomes its rerun archetype; the plane (a floor) is left to the viewer's grid."""
+    """Each shape becomes its rerun archetype; the plane (the floor of a free body) a thin box."""
     model = mujoco.MjModel.from_xml_string(ALL_GEOM_TYPES_XML)
     kinds = {item.entity_path: type(item.archetype).__name__ for item in MujocoScene(model).items}
     assert kinds == {
+        "world/geoms/ground": "Boxes3D",
         "world/bodies/thing/geoms/a_box": "Boxes3D",
         "world/bodies/thing/geoms/a_sphere": "Ellipsoids3D",
         "world/bodies/thing/geoms/an_ellipsoid": "Ellipsoids3D",
@@ -281,6 +288,188 @@ def test_vectorised_body_poses_equal_mujocos_mj_kinematics(model_source):
     np.testing.assert_allclose(positions, expected_positions, atol=1e-12)
     same_sign = np.sign(np.sum(quaternions * expected, axis=-1, keepdims=True))  # q and -q: one rotation
     np.testing.assert_allclose(quaternions * same_sign, expected, atol=1e-12)
+
+
+GYMNASIUM_ASSETS = Path(gymnasium.__file__).parent / "envs" / "mujoco" / "assets"
+VELOCITY_MODELS = ("hopper.xml", "walker2d.xml", "half_cheetah.xml", "swimmer.xml", "ant.xml", "humanoid.xml")
+
+PRIMITIVES_XML = """
+<mujoco>
+  <asset><mesh name="wedge" vertex="0 0 0  1 0 0  0 1 0  0 0 1  1 1 0.5"/></asset>
+  <worldbody>
+    <geom name="floor" type="plane" size="3 2 0.1" pos="0.5 -0.2 0.1" euler="0.1 0.2 0"/>
+    <geom name="endless" type="plane" size="0 0 1" pos="0 0 -1"/>
+    <body name="base" pos="0.1 0.2 0.5" euler="0.3 -0.2 0.5">
+      <joint type="slide" axis="1 0 0"/>
+      <joint type="slide" axis="0 0 1"/>
+      <joint type="hinge" axis="0 1 0" ref="0.3"/>
+      <geom name="box" type="box" size="0.1 0.2 0.3" pos="0.2 0 0" euler="0.4 0.1 -0.3"/>
+      <geom name="capsule" type="capsule" fromto="0 0 0 0.3 0.4 0.5" size="0.05"/>
+      <body name="arm" pos="0 0 0.6">
+        <joint type="ball" pos="0.1 0 0"/>
+        <geom name="cylinder" type="cylinder" fromto="0 0 0 0.5 -0.2 0.1" size="0.04"/>
+        <geom name="ellipsoid" type="ellipsoid" size="0.1 0.2 0.05" pos="0 0.3 0" euler="0.2 0.3 0.4"/>
+        <geom name="ball" type="sphere" size="0.07" pos="0.1 0.1 0.1"/>
+        <geom name="wedge" type="mesh" mesh="wedge" pos="0.2 0 0" euler="0.5 0 0.2"/>
+      </body>
+    </body>
+  </worldbody>
+</mujoco>
+"""
+"""Every primitive, capsule and cylinder by ``fromto``, rotated, on a chain of slide, hinge and ball
+joints (Gymnasium's planar robots' root), over a finite and an infinite floor."""
+
+
+def _velocity_model(source: str) -> mujoco.MjModel:
+    if source == "primitives":
+        return mujoco.MjModel.from_xml_string(PRIMITIVES_XML)
+    return mujoco.MjModel.from_xml_path(str(GYMNASIUM_ASSETS / source))
+
+
+def _random_states(model: mujoco.MjModel, count: int, seed: int) -> np.ndarray:
+    """qpos0 moved at random: slides by up to 2 m, hinges by up to pi, free joints to a random
+    position and random unit quaternion, ball joints to a random unit quaternion."""
+    rng = np.random.default_rng(seed)
+    states = np.tile(model.qpos0, (count, 1))
+    for joint in range(model.njnt):
+        kind, address = int(model.jnt_type[joint]), model.jnt_qposadr[joint]
+        if kind == mujoco.mjtJoint.mjJNT_FREE:
+            states[:, address:address + 3] = rng.normal(size=(count, 3))
+            address += 3
+        if kind in (mujoco.mjtJoint.mjJNT_FREE, mujoco.mjtJoint.mjJNT_BALL):
+            quaternions = rng.normal(size=(count, 4))
+            states[:, address:address + 4] = quaternions / np.linalg.norm(quaternions, axis=1, keepdims=True)
+        elif kind == mujoco.mjtJoint.mjJNT_SLIDE:
+            states[:, address] += rng.uniform(-2, 2, size=count)
+        else:
+            states[:, address] += rng.uniform(-np.pi, np.pi, size=count)
+    return states
+
+
+@pytest.mark.parametrize("source", [*VELOCITY_MODELS, "primitives"])
+def test_vectorised_body_poses_equal_mj_kinematics_on_the_velocity_robots(source):
+    """Gymnasium's six robots use free, slide and hinge joints (no ball joint: the primitives model
+    and the joint chain above have one)."""
+    model = _velocity_model(source)
+    scene = MujocoScene(model)
+    states = _random_states(model, 50, seed=4)
+    positions, quaternions = scene.body_poses(states)  # rerun's (x, y, z, w)
+    data = mujoco.MjData(model)
+    for state, position, quaternion in zip(states, positions, quaternions):
+        data.qpos[:] = state
+        mujoco.mj_kinematics(model, data)
+        np.testing.assert_allclose(position, data.xpos, rtol=0, atol=1e-10)
+        expected = np.concatenate([data.xquat[:, 1:], data.xquat[:, :1]], axis=1)
+        same_sign = np.sign(np.sum(quaternion * expected, axis=1, keepdims=True))  # q and -q: one rotation
+        np.testing.assert_allclose(quaternion * same_sign, expected, rtol=0, atol=1e-10)
+
+
+def _matrix(xyzw) -> np.ndarray:
+    matrix = np.empty(9)
+    mujoco.mju_quat2Mat(matrix, np.array([xyzw[3], *xyzw[:3]], dtype=np.float64))
+    return matrix.reshape(3, 3)
+
+
+_ARCHETYPE_OF_GEOM_TYPE = {int(kind): archetype for kind, archetype in (
+    (mujoco.mjtGeom.mjGEOM_PLANE, "Boxes3D"), (mujoco.mjtGeom.mjGEOM_BOX, "Boxes3D"),
+    (mujoco.mjtGeom.mjGEOM_SPHERE, "Ellipsoids3D"), (mujoco.mjtGeom.mjGEOM_ELLIPSOID, "Ellipsoids3D"),
+    (mujoco.mjtGeom.mjGEOM_CAPSULE, "Capsules3D"), (mujoco.mjtGeom.mjGEOM_CYLINDER, "Cylinders3D"),
+    (mujoco.mjtGeom.mjGEOM_MESH, "Mesh3D"))}
+
+
+@pytest.mark.parametrize("source", [*VELOCITY_MODELS, "primitives"])
+def test_every_geom_is_recorded_as_its_primitive_where_mujoco_places_it(tmp_path, source):
+    """Read back from the .rrd: each geom's primitive, composed with its body's recorded pose, lies
+    where ``mj_kinematics`` puts the geom (``geom_xpos`` / ``geom_xmat``) in every state, with
+    MuJoCo's sizes (capsule and cylinder radius and half-length, box half-sizes, a plane's
+    half-extents with its top face on the plane) and MuJoCo's colour."""
+    model = _velocity_model(source)
+    states = _random_states(model, 6, seed=5)
+    length = len(states) - 1
+    path = tmp_path / "scene.rrd"
+    recorder = EpisodeRecorder(open_recording(f"save:{path}"), MujocoScene(model), ("velocity",), (25.0,), 0.01,
+                               velocity_threshold=1.0)
+    recorder.record_episode(states, np.zeros((length, 1)), np.zeros(length), np.zeros((length, 1)), number=0,
+                            velocities=np.zeros(length))
+    recorder.close()
+    recording = Recording(path)
+    data = mujoco.MjData(model)
+    geom_entities = {entity for entity in recording.static if "/geoms/" in entity}
+    expected_entities = set()
+    for geom in range(model.ngeom):
+        name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, geom) or f"geom_{geom}"
+        body = model.geom_bodyid[geom]
+        body_name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, body) or f"body_{body}"  # Ant's legs: unnamed
+        parent = "world" if body == 0 else f"world/bodies/{body_name}"
+        entity = f"{parent}/geoms/{name}"
+        expected_entities.add(entity)
+        kind, size = model.geom_type[geom], model.geom_size[geom]
+        archetype = _ARCHETYPE_OF_GEOM_TYPE[int(kind)]
+        shape = {key.split(":")[1]: value for key, value in recording.static[entity].items()
+                 if key.startswith(f"{archetype}:")}
+        assert shape, f"{entity}: no {archetype}"
+        if source != "primitives":  # Gymnasium's robots set an rgba, which MuJoCo draws over the material's
+            rgba = shape["colors"][0]
+            recorded = [(rgba >> shift) & 255 for shift in (24, 16, 8, 0)]
+            np.testing.assert_allclose(recorded, 255 * model.geom_rgba[geom], atol=0.51, err_msg=entity)
+        for state_index, state in enumerate(states):
+            data.qpos[:] = state
+            mujoco.mj_kinematics(model, data)
+            if body == 0:
+                body_position, body_rotation = np.zeros(3), np.eye(3)
+            else:
+                rows = recording.rows[parent]
+                body_position = rows["Transform3D:translation"][state_index]
+                body_rotation = _matrix(rows["Transform3D:quaternion"][state_index])
+            geom_position, geom_rotation = data.geom_xpos[geom], data.geom_xmat[geom].reshape(3, 3)
+            if archetype == "Mesh3D":
+                vertices = np.asarray(shape["vertex_positions"]) @ body_rotation.T + body_position
+                start, count = model.mesh_vertadr[model.geom_dataid[geom]], model.mesh_vertnum[model.geom_dataid[geom]]
+                expected = model.mesh_vert[start:start + count] @ geom_rotation.T + geom_position
+                np.testing.assert_allclose(vertices, expected, atol=1e-5, err_msg=entity)
+                continue
+            rotation = body_rotation @ _matrix(shape["quaternions"][0])
+            anchor = body_position + body_rotation @ np.asarray(shape["translations" if archetype == "Capsules3D"
+                                                                      else "centers"][0])
+            if archetype == "Capsules3D":  # from one end cap's centre to the other's
+                np.testing.assert_allclose(anchor, geom_position - geom_rotation[:, 2] * size[1], atol=1e-5)
+                np.testing.assert_allclose(anchor + rotation[:, 2] * shape["lengths"][0],
+                                           geom_position + geom_rotation[:, 2] * size[1], atol=1e-5)
+                assert shape["radii"][0] == pytest.approx(size[0])
+                continue
+            if kind == mujoco.mjtGeom.mjGEOM_PLANE:  # a thin box whose top face is the plane
+                half_sizes = np.asarray(shape["half_sizes"][0])
+                expected_half = [h if h > 0 else INFINITE_PLANE_HALF_SIZE for h in size[:2]]
+                np.testing.assert_allclose(half_sizes[:2], expected_half, rtol=1e-6)
+                assert 0 < half_sizes[2] <= 0.05
+                anchor = anchor + rotation[:, 2] * half_sizes[2]
+            np.testing.assert_allclose(anchor, geom_position, atol=1e-5, err_msg=entity)
+            np.testing.assert_allclose(rotation, geom_rotation, atol=1e-5, err_msg=entity)
+            if kind in (mujoco.mjtGeom.mjGEOM_BOX, mujoco.mjtGeom.mjGEOM_ELLIPSOID):
+                np.testing.assert_allclose(shape["half_sizes"][0], size, rtol=1e-6)
+            elif kind == mujoco.mjtGeom.mjGEOM_SPHERE:
+                np.testing.assert_allclose(shape["half_sizes"][0], [size[0]] * 3, rtol=1e-6)
+            elif kind == mujoco.mjtGeom.mjGEOM_CYLINDER:
+                assert (shape["lengths"][0], shape["radii"][0]) == pytest.approx((2 * size[1], size[0]))
+    assert geom_entities == expected_entities, "every geom, and nothing else"
+    assert len(recording.rows["episode/velocity"]["step"]) == length
+
+
+def test_fixed_mechanisms_keep_the_viewers_grid_and_floating_robots_get_their_floor_and_a_following_eye():
+    cartpole = gymnasium.make("SafeCartPole-v0").unwrapped.model
+    assert not draws_planes(cartpole)
+    assert not any("floor" in item.entity_path for item in MujocoScene(cartpole).items)
+    assert ground_grid(cartpole) is None
+    assert default_eye(cartpole).tracking_entity is None  # CartPole's fixed side camera
+    for source in VELOCITY_MODELS:
+        model = _velocity_model(source)
+        assert draws_planes(model), source
+        grid = ground_grid(model)
+        floor_height = model.geom_pos[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, "floor")][2]
+        np.testing.assert_allclose(grid.plane.as_arrow_array().to_pylist()[0], [0, 0, 1, floor_height + 0.002],
+                                   atol=1e-6)
+        eye = default_eye(model)  # the model's tracking camera, following the torso
+        assert eye.tracking_entity.as_arrow_array().to_pylist() == ["world/bodies/torso"], source
 
 
 def test_running_episode_cost_continues_across_a_flush_inside_an_episode(tmp_path):
@@ -396,6 +585,185 @@ def test_qpos_from_observations_inverts_the_envs_observation_function(env_id):
     np.testing.assert_allclose(np.sin(recovered), np.sin(qpos), atol=1e-12)
     if env_id == "SafeCartPole-v0":
         np.testing.assert_array_equal(recovered[:, 0], qpos[:, 0])
+
+
+# --- velocity tasks ---------------------------------------------------------------------------------------
+
+VELOCITY_IDS = ("SafeHopperVelocity-v0", "SafeWalker2dVelocity-v0", "SafeHalfCheetahVelocity-v0",
+                "SafeSwimmerVelocity-v0", "SafeAntVelocity-v0", "SafeHumanoidVelocity-v0")
+needs_velocity_ids = pytest.mark.skipif(
+    not all(env_id in gymnasium.registry for env_id in VELOCITY_IDS),
+    reason="the velocity ids (safe_suite/envs/velocity.py) are not registered by `import safe_suite` yet")
+
+
+@needs_velocity_ids
+@pytest.mark.parametrize("env_id", ["SafeHopperVelocity-v0", "SafeAntVelocity-v0"])
+def test_record_cli_plots_a_velocity_tasks_velocity_against_its_threshold_beside_the_posed_robot(tmp_path, env_id):
+    """``safe-suite record`` on a velocity task, read back and checked against the env replayed
+    under the recorded actions: one velocity row per step (``info["velocity"]`` and the threshold),
+    the cost and reward rows, one action series per action dimension, the root body posed from
+    MjData's qpos (which the observation lacks: no root x), every geom of the model and its floor."""
+    from safe_suite.cli import main
+
+    path = tmp_path / "velocity.rrd"
+    assert main(["record", "--env", env_id, "--episodes", "1", "--seed", "2", "--out", str(path)]) == 0
+    recording = Recording(path)
+    env = gymnasium.make(env_id)
+    task = env.unwrapped
+    actions = recording.scalars("episode/action")
+    steps = len(actions)
+    assert actions.shape == (steps, env.action_space.shape[0]) and steps > 1
+    velocity_rows = recording.scalars("episode/velocity")
+    assert velocity_rows.shape == (steps, 2), "one row per step: the velocity and the threshold"
+    assert len(recording.rows["episode/reward"]["step"]) == steps
+
+    env.reset(seed=2)  # record's episode 0 resets with --seed
+    data = task.data
+    kinematics = mujoco.MjData(task.model)
+    torso = mujoco.mj_name2id(task.model, mujoco.mjtObj.mjOBJ_BODY, "torso")
+
+    def torso_position() -> np.ndarray:
+        kinematics.qpos[:] = data.qpos
+        mujoco.mj_kinematics(task.model, kinematics)
+        return kinematics.xpos[torso].copy()
+
+    velocities, costs, rewards, torso_positions = [], [], [], [torso_position()]
+    for action in actions:
+        _, reward, terminated, truncated, info = env.step(action.astype(env.action_space.dtype))
+        velocities.append(info["velocity"])
+        costs.append(info["costs"][0])
+        rewards.append(reward)
+        torso_positions.append(torso_position())
+    assert terminated or truncated, "the recorded episode ends where the env's does"
+    np.testing.assert_allclose(velocity_rows[:, 0], velocities, rtol=1e-12)
+    np.testing.assert_array_equal(velocity_rows[:, 1], task.velocity_threshold)
+    step_cost, episode_cost, limit = recording.episode_costs("velocity")
+    np.testing.assert_array_equal(step_cost, costs)
+    np.testing.assert_allclose(episode_cost, np.cumsum(costs))
+    np.testing.assert_array_equal(limit, task.cost_limits[0])
+    np.testing.assert_allclose(recording.rewards()[0], rewards, rtol=1e-12)
+    torso_rows = recording.rows["world/bodies/torso"]
+    recorded_torso = torso_rows["Transform3D:translation"]
+    np.testing.assert_allclose(recorded_torso, torso_positions, atol=1e-5)  # float32 in the file
+    # sim_time advances by the env step's dt (frame_skip MuJoCo steps), not the model's timestep
+    np.testing.assert_allclose(torso_rows["sim_time"], torso_rows["step"] * task.dt, atol=1e-9)
+    assert np.ptp(recorded_torso[:, 0]) > 1e-3, "the torso's x moves (read from MjData, not the observation)"
+    geoms = {entity for entity in recording.static if "/geoms/" in entity}
+    assert len(geoms) == task.model.ngeom and "world/geoms/floor" in geoms
+    assert recording.has_blueprint
+
+
+@needs_velocity_ids
+@pytest.mark.parametrize("env_id", VELOCITY_IDS)
+def test_qpos_from_observations_of_a_velocity_task_is_exact_but_for_the_integrated_root_position(env_id):
+    """The observations lack the root's x (and y for Swimmer, Ant, Humanoid): every other
+    coordinate comes back exactly, the root's by integrating its observed velocity (checked to
+    stay within 2 cm per metre travelled plus the reset noise, over a random episode)."""
+    env = gymnasium.make(env_id)
+    task = env.unwrapped
+    env.action_space.seed(0)
+    observation, _ = env.reset(seed=0)
+    observations, states = [observation], [task.data.qpos.copy()]
+    for _ in range(200):
+        observation, _, terminated, truncated, _ = env.step(env.action_space.sample())
+        observations.append(observation)
+        states.append(task.data.qpos.copy())
+        if terminated or truncated:
+            break
+    states = np.array(states)
+    recovered = qpos_from_observations(env, np.array(observations))
+    excluded = 1 if env_id in ("SafeHopperVelocity-v0", "SafeWalker2dVelocity-v0", "SafeHalfCheetahVelocity-v0") else 2
+    np.testing.assert_array_equal(recovered[:, excluded:], states[:, excluded:])
+    travelled = np.abs(states[:, :excluded] - states[0, :excluded]).max()
+    reset_noise = np.abs(states[0, :excluded] - task.init_qpos[:excluded]).max()
+    assert np.abs(recovered[:, :excluded] - states[:, :excluded]).max() <= reset_noise + 0.02 * max(travelled, 0.1)
+    observed = gymnasium.make(env_id, exclude_current_positions_from_observation=False)
+    observation, _ = observed.reset(seed=0)
+    observation, *_ = observed.step(observed.action_space.sample())
+    np.testing.assert_array_equal(qpos_from_observations(observed, observation[None]), observed.unwrapped.data.qpos[None])
+
+
+@needs_velocity_ids
+def test_training_replays_of_a_velocity_task_pose_the_robot_and_show_its_cost(tmp_path):
+    env_id = "SafeHopperVelocity-v0"
+    path = tmp_path / "train.rrd"
+    recorder = open_training_recording(f"save:{path}", env_id, replay_every=1)
+    env = gymnasium.make(env_id)
+    env.action_space.seed(1)
+    observation, _ = env.reset(seed=1)
+    observations, actions, rewards, costs, heights = [observation], [], [], [], [env.unwrapped.data.qpos[1]]
+    done = False
+    while not done:
+        action = env.action_space.sample()
+        observation, reward, terminated, truncated, info = env.step(action)
+        observations.append(observation)
+        actions.append(action)
+        rewards.append(reward)
+        costs.append(info["costs"])
+        heights.append(env.unwrapped.data.qpos[1])
+        done = terminated or truncated
+    trace = argparse.Namespace(observations=np.array(observations), actions=np.array(actions),
+                               rewards=np.array(rewards), costs=np.array(costs), terminated=True)
+    recorder.on_episode(1, trace)
+    recorder.on_iteration(1, {"iteration": 1, "return": float(np.sum(rewards)), "cost_velocity": 0.0})
+    recorder.close()
+    recording = Recording(path)
+    assert len(recording.rows["world/bodies/torso"]["step"]) == len(observations)
+    # rootz is observed: the torso's height is exact (its x is integrated)
+    model = env.unwrapped.model  # rootz: the torso's height is body_pos z + qpos[1] - qpos0[1]
+    np.testing.assert_allclose(recording.rows["world/bodies/torso"]["Transform3D:translation"][:, 2],
+                               model.body_pos[1][2] + np.array(heights) - model.qpos0[1], atol=1e-5)
+    np.testing.assert_array_equal(recording.episode_costs("velocity")[0], np.array(costs)[:, 0])
+    assert "episode/velocity" not in recording.rows, "a trace holds no info['velocity']"
+
+
+@needs_velocity_ids
+def test_a_velocity_task_trained_with_rerun_replays_and_its_checkpoint_records(tmp_path):
+    """The training loop's replays of a velocity task (poses from its observations) and
+    ``record --checkpoint`` of the run (a Gaussian policy on 3 action dimensions)."""
+    pytest.importorskip("torch")
+    from safe_suite.cli import main
+
+    training_path, episodes_path, run = tmp_path / "train.rrd", tmp_path / "trained.rrd", tmp_path / "run"
+    assert main(["train", "--algo", "pdo", "--env", "SafeHopperVelocity-v0", "--iterations", "1",
+                 "--steps-per-iteration", "2000", "--set", "hidden_sizes=16,16", "--out", str(run), "--quiet",
+                 "--rerun", f"save:{training_path}", "--rerun-every", "1"]) == 0
+    training = Recording(training_path)
+    assert len(training.rows["world/bodies/torso"]["step"]) == len(training.rows["episode/reward"]["step"]) + 1
+    assert "training/cost/velocity" in training.rows and "episode/velocity" not in training.rows
+    assert main(["record", "--checkpoint", str(run), "--episodes", "1", "--out", str(episodes_path)]) == 0
+    recorded = Recording(episodes_path)
+    steps = len(recorded.rows["episode/reward"]["step"])
+    assert recorded.scalars("episode/velocity").shape == (steps, 2)
+    assert recorded.scalars("episode/action").shape == (steps, 3)
+
+
+def _episode_view_contents(blueprint) -> list[list[str]]:
+    scene_and_episode = blueprint.root_container.contents
+    return [view.contents for view in scene_and_episode[1].contents]
+
+
+def test_the_default_layout_plots_the_velocity_only_for_a_task_that_reports_one():
+    model = _velocity_model("hopper.xml")
+    with_velocity = _episode_view_contents(default_blueprint(("velocity",), model, velocity=True))
+    assert with_velocity == [["episode/velocity"], ["episode/cost/velocity"], ["episode/reward"]]
+    without = _episode_view_contents(default_blueprint(("zone", "angle")))
+    assert without == [["episode/cost/zone"], ["episode/cost/angle"], ["episode/reward"]]
+
+
+def test_a_velocity_recorder_needs_each_steps_velocity(tmp_path):
+    model = mujoco.MjModel.from_xml_string(PRIMITIVES_XML)
+    recorder = EpisodeRecorder(open_recording(f"save:{tmp_path / 'v.rrd'}"), MujocoScene(model), ("velocity",),
+                               (25.0,), 0.01, velocity_threshold=0.5)
+    recorder.start_episode(model.qpos0, 0)
+    with pytest.raises(ValueError, match="velocity"):
+        recorder.record_step(model.qpos0, 0.0, 1.0, np.zeros(1))
+    with pytest.raises(ValueError, match="velocities"):
+        recorder.record_episode(np.tile(model.qpos0, (3, 1)), np.zeros(2), np.zeros(2), np.zeros((2, 1)), number=1)
+    recorder.record_step(model.qpos0, 0.0, 1.0, np.zeros(1), velocity=0.7)
+    recorder.end_episode()
+    recorder.close()
+    np.testing.assert_array_equal(Recording(tmp_path / "v.rrd").scalars("episode/velocity"), [[0.7, 0.5]])
 
 
 # --- a trained policy -------------------------------------------------------------------------------------
@@ -615,5 +983,5 @@ def test_perf_times_the_same_episodes_plain_and_recorded(tmp_path):
     perf.measure_recording(cases, rounds=1)  # raises if a recorded run takes other episodes than the plain one
     table = perf.format_recording_table(cases)
     assert all(case.steps > 0 and case.name in table for case in cases)
-    assert len(cases) == 3
+    assert len(cases) == 4 and any("SafeHopperVelocity-v0" in case.name for case in cases)
 

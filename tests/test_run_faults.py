@@ -167,6 +167,9 @@ def test_a_corrupted_checkpoint_is_refused_on_resume_naming_the_file(tmp_path, c
     assert len(rows(folder)) == 2  # nothing trained on garbage
     status, _, err = cli(capsys, "eval", "--checkpoint", str(folder / "checkpoint.pt"))
     assert status == 2 and one_line(err) and "corrupted" in err
+    status, _, err = cli(capsys, "record", "--checkpoint", str(folder / "checkpoint.pt"), "--out",
+                         str(tmp_path / "r.rrd"))
+    assert status == 2 and one_line(err) and "corrupted" in err
 
 
 def test_a_bench_marks_the_run_with_a_corrupted_checkpoint_failed_and_trains_the_others(tmp_path, capsys):
@@ -181,6 +184,12 @@ def test_a_bench_marks_the_run_with_a_corrupted_checkpoint_failed_and_trains_the
     assert "corrupted" in (broken / "error.txt").read_text()
     assert len(rows(out / "SafeCartPole-v0" / "trpo" / "seed_1")) == 2
     assert len(rows(broken)) == 1
+    # 5: the report lists the failed run as not counted and exits 1, unless --partial.
+    status, printed, err = cli(capsys, "report", str(out))
+    assert status == 1 and "not counted" in printed and "SafeCartPole-v0/trpo/seed_0" in printed
+    assert "--partial" in err
+    status, printed, _ = cli(capsys, "report", str(out), "--partial")
+    assert status == 0 and "not counted" in printed
 
 
 def test_a_checkpoint_cut_short_or_without_its_header_is_refused(tmp_path):
@@ -475,6 +484,24 @@ def test_a_resumed_run_records_beside_the_earlier_recording(tmp_path, capsys):
     second = tmp_path / "training-2.rrd"
     assert recording.read_bytes() == first and second.stat().st_size > 0
     assert f"{recording} exists and is kept" in err and str(second) in out
+
+
+# --- 13. Ray at a wrong address ----------------------------------------------------------------------
+
+
+def test_bench_on_an_unreachable_ray_address_exits_1_naming_it(tmp_path, capsys):
+    pytest.importorskip("ray")
+    import socket
+
+    with socket.socket() as probe:  # a port nobody listens on
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    address = f"127.0.0.1:{port}"
+    started = time.monotonic()
+    status, _, err = cli(capsys, "bench", "--backend", "ray", "--ray-address", address, "--algos", "trpo",
+                         "--iterations", "1", "--out", str(tmp_path / "b"), *TINY_BENCH, "--seeds", "1")
+    assert status == 1 and address in err and "Traceback" not in err
+    assert time.monotonic() - started < 40
 
 
 # --- the folder on its own -----------------------------------------------------------------------------

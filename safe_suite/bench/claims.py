@@ -11,8 +11,9 @@ the last 10 iterations; mean ± std over seeds):
 (e) PDO is sensitive to its dual step size.
 
 Each line gives the numbers and a verdict computed by a fixed rule, stated in the line, so a
-reader can disagree with the rule and still use the numbers. A claim whose variants are missing
-from the folder is skipped. The variants read are ``crpo`` and ``pdo`` (the algorithms' defaults)
+reader can disagree with the rule and still use the numbers. Only the runs the report counts
+(finished and intact, see ``report``) enter. A claim whose variants are missing from the folder is
+skipped. The variants read are ``crpo`` and ``pdo`` (the algorithms' defaults)
 and, for (d) and (e), ``crpo-eta=<v>`` and ``pdo-dual_lr=<v>`` with the default run as one point.
 """
 
@@ -23,7 +24,7 @@ import re
 import statistics
 from typing import Optional, Sequence
 
-from safe_suite.bench.report import GroupSummary, Statistic
+from safe_suite.bench.report import GroupSummary, RunData, Statistic
 
 SWEEPS = {"d": ("crpo", "eta"), "e": ("pdo", "dual_lr")}
 
@@ -158,15 +159,22 @@ def check_claims(groups: Sequence[GroupSummary], defaults: dict[str, dict[str, f
     return "\n".join(lines)
 
 
-def claims_for_folder(folder) -> str:
-    """:func:`check_claims` on a bench folder (the default runs' eta and dual_lr read from their configs)."""
-    from safe_suite.bench.report import load_bench, summarize
+def claims_for_runs(runs: Sequence[RunData]) -> str:
+    """:func:`check_claims` on counted runs (the default runs' eta and dual_lr read from their configs)."""
+    from safe_suite.bench.report import summarize
 
-    runs = load_bench(folder)
     defaults: dict[str, dict[str, float]] = {}
     for run in runs:
         if run.variant in ("crpo", "pdo"):
             for key in ("eta", "dual_lr"):
-                if isinstance(run.config.get(key), (int, float)):
-                    defaults.setdefault(run.env_id, {})[key] = float(run.config[key])
+                value = run.config.get(key)
+                if isinstance(value, (int, float)) and not isinstance(value, bool):
+                    defaults.setdefault(run.env_id, {})[key] = float(value)
     return check_claims(summarize(runs), defaults)
+
+
+def claims_for_folder(folder) -> str:
+    """:func:`claims_for_runs` on a bench folder's counted runs (``report.load_bench``)."""
+    from safe_suite.bench.report import load_bench
+
+    return claims_for_runs(load_bench(folder).runs)

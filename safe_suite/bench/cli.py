@@ -10,7 +10,7 @@ import time
 from pathlib import Path
 
 from algos.config import ALGORITHMS, PAPER_ALGORITHMS, ConfigError
-from safe_suite.bench.report import build_report
+from safe_suite.bench.report import report_command
 from safe_suite.bench.runner import (
     BenchInterrupted,
     LocalExecutor,
@@ -128,6 +128,9 @@ def _run_locked(args: argparse.Namespace, out: Path, envs: list[str], runs: list
     try:
         with interrupts_raise():
             outcomes = run_bench(runs, executor, on_poll)
+    except _connection_errors(args) as error:
+        print(f"safe-suite bench: error: {error}", file=sys.stderr)
+        return 1
     except (BenchInterrupted, KeyboardInterrupt) as interrupt:
         if bar is not None:
             bar.close()
@@ -145,16 +148,18 @@ def _run_locked(args: argparse.Namespace, out: Path, envs: list[str], runs: list
     print(f"trained {trained} runs, skipped {skipped} already finished, {len(failed)} failed, in {elapsed:,.0f} s")
     for outcome in failed:
         print(f"FAILED {outcome.run.label}: {outcome.error} (see {outcome.run.out_dir / 'error.txt'})")
-    try:
-        table, _, figures = build_report(out)
-    except FileNotFoundError as error:
-        print(f"safe-suite bench: no results to report: {error}", file=sys.stderr)
-        return 1
     print()
-    print(table)
-    print()
-    print(f"summaries: {out / 'summary.json'}, {out / 'summary.csv'}; figures: {', '.join(str(f) for f in figures)}")
-    return 1 if failed else 0
+    status = report_command(out, name="safe-suite bench")
+    return max(status, 1 if failed else 0)
+
+
+def _connection_errors(args: argparse.Namespace) -> tuple[type[BaseException], ...]:
+    """The executor's "cannot reach the cluster" errors (none for the local backend)."""
+    if args.backend != "ray":
+        return ()
+    from safe_suite.bench.ray_backend import RayConnectionError
+
+    return (RayConnectionError,)
 
 
 def _check_env(env_id: str) -> None:
@@ -175,22 +180,9 @@ def add_report_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("folder", metavar="DIR", help="a bench folder (made by safe-suite bench)")
     parser.add_argument("--claims", action="store_true",
                         help="also check the paper's claims (a)-(e) on the folder's crpo / pdo variants and sweeps")
+    parser.add_argument("--partial", action="store_true",
+                        help="exit 0 even when some run folders are not counted (they are listed under the table)")
 
 
 def run_report_command(args: argparse.Namespace) -> int:
-    try:
-        table, _, figures = build_report(args.folder)
-    except FileNotFoundError as error:
-        print(f"safe-suite report: error: {error}", file=sys.stderr)
-        return 2
-    print(table)
-    print()
-    folder = Path(args.folder)
-    print(f"summaries: {folder / 'summary.json'}, {folder / 'summary.csv'}; figures: {', '.join(str(f) for f in figures)}")
-    if args.claims:
-        from safe_suite.bench.claims import claims_for_folder
-
-        print()
-        print("the paper's claims (Section 5, Appendix A) on these runs:")
-        print(claims_for_folder(folder))
-    return 0
+    return report_command(args.folder, partial=args.partial, claims=args.claims)
