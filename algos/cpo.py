@@ -365,8 +365,11 @@ def cpo_step(policy: Policy, batch: PolicyBatch, constraint_values: np.ndarray, 
     ``batch.advantages`` holds the reward advantage in column 0 and the p cost advantages after it;
     ``constraint_values`` are c_i = J_i - d_i. g and B_i are the gradients of the surrogates
     mean_j [pi_w(a_j|s_j) / pi_old(a_j|s_j) A_kj]; B is multiplied by ``cost_gradient_scale`` so that
-    B x predicts the change of J_i in the units of c (see the wiring notes: 1 with standardised cost
-    advantages, as OmniSafe; the mean episode length with raw advantages of undiscounted costs).
+    B x predicts the change of J_i in the units of c. The training loop (``cpo_cost_units="episode"``,
+    the default) uses J_i = the mean undiscounted cost per finished episode, as CRPO's J_i, raw
+    (unstandardised) cost advantages, and the scale = batch samples / finished episodes: the
+    per-sample surrogate's gradient times the samples per episode is the gradient of the episode
+    cost. ``cpo_cost_units="omnisafe"`` uses standardised cost advantages and scale 1, as OmniSafe.
     The line search (paper, Section 6.1; OmniSafe's _cpo_search_step) tries fractions
     backtrack^j of the step and keeps the first whose mean KL is <= max_kl, whose every cost surrogate
     rises by at most max(0, -c_i) (scaled like B) and, when the old policy satisfies every constraint

@@ -242,6 +242,17 @@ class RayExecutor:
             ref = task.remote(run.config.to_json_dict(), str(run.out_dir.resolve()), str(token_path.resolve()),
                               token, _folder_files(run.out_dir))
             pending[ref] = (run, time.perf_counter())
+        try:
+            outcomes = self._collect(ray, pending, on_poll)
+        except BaseException:  # SIGINT / SIGTERM (BenchInterrupted): stop the tasks on a cluster too
+            for ref in pending:
+                ray.cancel(ref, force=True)
+            raise
+        token_path.unlink(missing_ok=True)
+        return outcomes
+
+    def _collect(self, ray, pending: dict, on_poll: Callable[[], None]) -> list[RunOutcome]:
+        """Wait for every task of ``pending`` (ref -> (run, start)), turning each into its outcome."""
         outcomes = []
         while pending:
             ready, _ = ray.wait(list(pending), num_returns=1, timeout=self.poll_seconds)
@@ -267,5 +278,4 @@ class RayExecutor:
                 status = "finished" if is_finished(run) else "failed"
                 outcomes.append(RunOutcome(run, status, "" if status == "finished" else "run ended early", seconds))
             on_poll()
-        token_path.unlink(missing_ok=True)
         return outcomes
