@@ -58,10 +58,14 @@ class TaskDefaults:
 
 
 TASK_DEFAULTS: tuple[TaskDefaults, ...] = (
-    TaskDefaults("cartpole", ("SafeCartPole-v0", "SafeCartPoleContinuous-v0"), {"dual_lr": 0.005},
-                 "the paper's settings (Appendix A): (128, 128) policy, TRPO inside, PDO's tuned dual step 0.005"),
-    TaskDefaults("acrobot", ("SafeAcrobot-v0", "SafeAcrobotContinuous-v0"), {"dual_lr": 0.0005},
-                 "the paper's settings (Appendix A); PDO's tuned dual step 0.0005"),
+    TaskDefaults("cartpole", ("SafeCartPole-v0", "SafeCartPoleContinuous-v0"),
+                 {"dual_lr": 0.005, "pid_kp": 0.005, "pid_ki": 0.0005},
+                 "the paper's settings (Appendix A): (128, 128) policy, TRPO inside, PDO's tuned dual step 0.005; "
+                 "TRPO-PID's gains measured here (docs/baselines.md: OmniSafe's kp 0.1, ki 0.01 collapse to short "
+                 "episodes on seeds 0 and 1, return 42.9; kp 0.005, ki 0.0005 reach 200.0, feasible)"),
+    TaskDefaults("acrobot", ("SafeAcrobot-v0", "SafeAcrobotContinuous-v0"),
+                 {"dual_lr": 0.0005, "pid_kp": 0.005, "pid_ki": 0.0005},
+                 "the paper's settings (Appendix A); PDO's tuned dual step 0.0005; TRPO-PID's gains are CartPole's"),
     TaskDefaults(
         "velocity", VELOCITY_ENV_IDS,
         {"steps_per_iteration": 20_000, "hidden_sizes": (64, 64), "gae_lambda": 0.95, "critic_lr": 1e-3,
