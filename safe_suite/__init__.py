@@ -1,15 +1,24 @@
-"""safe_suite: constrained MuJoCo CartPole and Acrobot for safe reinforcement learning.
+"""safe_suite: constrained MuJoCo tasks for safe reinforcement learning.
 
 Importing the package registers the Gymnasium ids below (a flat list, importing nothing heavy):
 
-===========================  =============  ==========  ==================
-id                           actions        episode     costs
-===========================  =============  ==========  ==================
-SafeCartPole-v0              Discrete(2)    <= 200      zone, angle
-SafeAcrobot-v0               Discrete(3)    500         swing1, swing2
-SafeCartPoleContinuous-v0    Box(-1, 1)     <= 200      zone, angle
-SafeAcrobotContinuous-v0     Box(-1, 1)     500         swing1, swing2
-===========================  =============  ==========  ==================
+===========================  ==================  ==========  ==================
+id                           actions             episode     costs
+===========================  ==================  ==========  ==================
+SafeCartPole-v0              Discrete(2)         <= 200      zone, angle
+SafeAcrobot-v0               Discrete(3)         500         swing1, swing2
+SafeCartPoleContinuous-v0    Box(-1, 1)          <= 200      zone, angle
+SafeAcrobotContinuous-v0     Box(-1, 1)          500         swing1, swing2
+SafeHopperVelocity-v0        Box(-1, 1, (3,))    <= 1000     velocity
+SafeWalker2dVelocity-v0      Box(-1, 1, (6,))    <= 1000     velocity
+SafeHalfCheetahVelocity-v0   Box(-1, 1, (6,))    1000        velocity
+SafeSwimmerVelocity-v0       Box(-1, 1, (2,))    1000        velocity
+SafeAntVelocity-v0           Box(-1, 1, (8,))    <= 1000     velocity
+SafeHumanoidVelocity-v0      Box(-.4, .4, (17,)) <= 1000     velocity
+===========================  ==================  ==========  ==================
+
+The velocity ids are Gymnasium's Hopper-v4 ... Humanoid-v4 with Safety-Gymnasium's v1 velocity
+cost (``safe_suite/envs/velocity.py`` holds the table of robots).
 """
 
 import os
@@ -29,11 +38,19 @@ ENV_IDS = (
     "SafeAcrobot-v0",
     "SafeCartPoleContinuous-v0",
     "SafeAcrobotContinuous-v0",
+    "SafeHopperVelocity-v0",
+    "SafeWalker2dVelocity-v0",
+    "SafeHalfCheetahVelocity-v0",
+    "SafeSwimmerVelocity-v0",
+    "SafeAntVelocity-v0",
+    "SafeHumanoidVelocity-v0",
 )
 
 _CARTPOLE = "safe_suite.envs.cartpole"
 _ACROBOT = "safe_suite.envs.acrobot"
 _VECTOR = "safe_suite.envs.vector"
+_VELOCITY = "safe_suite.envs.velocity:SafeVelocityEnv"
+_VELOCITY_VECTOR = "safe_suite.envs.velocity_vector:make_velocity_vector"
 
 _REGISTRATIONS = (
     ("SafeCartPole-v0", f"{_CARTPOLE}:SafeCartPoleEnv", f"{_VECTOR}:make_cartpole_vector", 200, False),
@@ -50,4 +67,24 @@ for _id, _entry, _vector_entry, _steps, _continuous in _REGISTRATIONS:
             vector_entry_point=_vector_entry,
             max_episode_steps=_steps,
             kwargs={"continuous": _continuous},
+        )
+
+# The velocity tasks: one env class, the robot named by the registration (a row of velocity.ROBOTS).
+_VELOCITY_REGISTRATIONS = (
+    ("SafeHopperVelocity-v0", "hopper"),
+    ("SafeWalker2dVelocity-v0", "walker2d"),
+    ("SafeHalfCheetahVelocity-v0", "half_cheetah"),
+    ("SafeSwimmerVelocity-v0", "swimmer"),
+    ("SafeAntVelocity-v0", "ant"),
+    ("SafeHumanoidVelocity-v0", "humanoid"),
+)
+
+for _id, _robot in _VELOCITY_REGISTRATIONS:
+    if _id not in registry:
+        register(
+            id=_id,
+            entry_point=_VELOCITY,
+            vector_entry_point=_VELOCITY_VECTOR,
+            max_episode_steps=1000,
+            kwargs={"robot": _robot},
         )

@@ -7,6 +7,11 @@ median over rounds. Ratios are taken between medians measured in this one run.
 A second table times rerun recording: the same episodes (same reset seeds, same actions) run
 plain and recorded through ``safe_suite.recording`` into a ``.rrd`` file (buffered, sent with
 ``send_columns``, written before the clock stops); the goal is at most 20% more wall time.
+
+A third table times the velocity tasks (``--tables velocity``, ``--robots hopper,ant``): each
+single env beside Gymnasium's v4 env of the robot (same actions, so the same episodes), and the
+batched env at 1, 16 and 64 envs beside the physics limit, bare ``mujoco.batch`` stepping the same
+model with the same frame skip, controls and resets (the batched env's own trajectory, replayed).
 """
 
 from __future__ import annotations
@@ -18,7 +23,7 @@ import tempfile
 import time
 import warnings
 from dataclasses import dataclass, field
-from typing import Callable
+from typing import Callable, Sequence
 
 import gymnasium
 import mujoco
@@ -162,16 +167,20 @@ def build_candidates(scale: float = 1.0) -> list[tuple[str, list[Candidate]]]:
     ]
 
 
-def measure(groups: list[tuple[str, list[Candidate]]], rounds: int) -> None:
-    """Time every candidate ``rounds`` times, interleaved, recording env-steps/s per round."""
+def measure(groups: list[tuple[str, list[Candidate]]], rounds: int,
+            clock: Callable[[], float] = time.perf_counter) -> None:
+    """Time every candidate ``rounds`` times, interleaved, recording env-steps/s per round.
+
+    ``clock`` is wall time by default; ``time.process_time`` (``--clock cpu``) counts this
+    process's CPU time, all threads, which other processes on a loaded machine do not inflate."""
     candidates = [c for _, group in groups for c in group]
     for candidate in candidates:  # warm-up: caches, lazy imports, first-call checks
         candidate.run()
     for _ in range(rounds):
         for candidate in candidates:
-            start = time.perf_counter()
+            start = clock()
             candidate.run()
-            candidate.rates.append(candidate.steps / (time.perf_counter() - start))
+            candidate.rates.append(candidate.steps / (clock() - start))
 
 
 def ratio_lines(groups: list[tuple[str, list[Candidate]]]) -> list[str]:
@@ -299,13 +308,16 @@ def _recording_case(name: str, env_id: str, episodes: int, folder: str,
 
 
 def build_recording_cases(folder: str, scale: float = 1.0) -> list[RecordingCase]:
-    """Random-policy episodes (the cheapest steps, so the largest relative overhead) of both tasks,
-    and CartPole driven by the trainers' policy network (``record --checkpoint``)."""
+    """Random-policy episodes (the cheapest steps, so the largest relative overhead) of both tasks
+    and of a velocity robot (Hopper: Box actions, the velocity series), and CartPole driven by the
+    trainers' policy network (``record --checkpoint``)."""
     cases = [
         _recording_case("SafeAcrobot-v0, random, 500-step episodes", "SafeAcrobot-v0", max(2, int(8 * scale)),
                         folder, _random_policy),
         _recording_case("SafeCartPole-v0, random, ~20-step episodes", "SafeCartPole-v0",
                         max(20, int(200 * scale)), folder, _random_policy),
+        _recording_case("SafeHopperVelocity-v0, random, ~22 steps", "SafeHopperVelocity-v0",
+                        max(10, int(100 * scale)), folder, _random_policy),
     ]
     try:
         cases.append(_recording_case("SafeCartPole-v0, policy network (128, 128)", "SafeCartPole-v0",
@@ -346,29 +358,219 @@ def format_recording_table(cases: list[RecordingCase]) -> str:
     return "\n".join(lines)
 
 
+# --- velocity tasks -----------------------------------------------------------------------------------
+
+VELOCITY_ENV_COUNTS = (1, 16, 64)
+VELOCITY_SINGLE_GOAL = 1.0  # single env / Gymnasium's v4 env of the same robot
+VELOCITY_BATCHED_GOAL = 0.80  # batched env / bare mujoco.batch stepping (the physics limit)
+# Env steps per round at --scale 1, about 0.1 s of physics each: robots differ 10x in step cost.
+VELOCITY_STEPS = {"hopper": 1000, "walker2d": 1000, "half_cheetah": 2000, "swimmer": 2000, "ant": 800, "humanoid": 300}
+
+
+def _replayed_batch_round(env: gymnasium.vector.VectorEnv, actions: np.ndarray, seed: int) -> tuple[
+        Callable[[], None], Callable[[], None]]:
+    """The batched env's round (reset with ``seed``, then ``actions``) and the physics limit: a bare
+    ``mujoco.batch.Batch`` of the same model and thread count stepping the same controls with the
+    same frame skip and resetting the same sub-envs to the same start states, with no other Python
+    per step. The env is run once here to learn its resets."""
+    import mujoco.batch
+
+    env.reset(seed=seed)
+    start_qpos, start_qvel = env.get_state()
+    restarts: list[tuple[np.ndarray, np.ndarray, np.ndarray] | None] = []
+    ended = np.zeros(env.num_envs, dtype=bool)
+    for row in actions:  # NEXT_STEP: the sub-envs that ended last step restart in this one
+        _, _, terminated, truncated, _ = env.step(row)
+        ids = np.flatnonzero(ended)
+        qpos, qvel = env.get_state()
+        restarts.append((ids, qpos[ids], qvel[ids]) if ids.size else None)
+        ended = terminated | truncated
+
+    def run_env() -> None:
+        step = env.step
+        env.reset(seed=seed)
+        for row in actions:
+            step(row)
+
+    batch = mujoco.batch.Batch(env.model, env.num_envs, nthread=env.nthread)
+    qpos_rows, qvel_rows, ctrl_rows = batch.bind("qpos"), batch.bind("qvel"), batch.bind("ctrl")
+    frame_skip, no_stage = env.frame_skip, mujoco.mjtStage.mjSTAGE_NONE
+
+    def run_limit() -> None:
+        batch.reset(stage=no_stage)
+        qpos_rows[:], qvel_rows[:] = start_qpos, start_qvel
+        for row, restart in zip(actions, restarts):
+            ctrl_rows[:] = row
+            batch.step(nstep=frame_skip)
+            if restart is not None:
+                ids, qpos, qvel = restart
+                batch.reset(ids, stage=no_stage)
+                qpos_rows[ids], qvel_rows[ids] = qpos, qvel
+
+    return run_env, run_limit
+
+
+def build_velocity_candidates(robots: list[str], scale: float = 1.0) -> list[tuple[str, list[Candidate]]]:
+    """Per robot: our single env, v4's (both through gymnasium.make, the same actions), and per env
+    count the physics limit and the batched env."""
+    from safe_suite.envs.velocity import ROBOTS, mujoco_warnings
+
+    groups = []
+    for name in robots:
+        robot = ROBOTS[name]
+        steps = max(50, int(VELOCITY_STEPS[name] * scale))
+        # Gymnasium deprecates the v4 ids; MuJoCo warns about half_cheetah.xml's settotalmass.
+        with warnings.catch_warnings(), mujoco_warnings():
+            warnings.simplefilter("ignore")
+            candidates = [
+                Candidate(f"{name} single env", steps, _single_env_round(robot.env_id, steps), []),
+                Candidate(f"{name} {robot.reference_id}", steps, _single_env_round(robot.reference_id, steps), []),
+            ]
+        for num_envs in VELOCITY_ENV_COUNTS:
+            calls = max(5, steps // num_envs)
+            env = gymnasium.make_vec(robot.env_id, num_envs=num_envs, vectorization_mode="vector_entry_point")
+            env.action_space.seed(num_envs)
+            actions = np.stack([env.action_space.sample() for _ in range(calls)])
+            run_env, run_limit = _replayed_batch_round(env, actions, seed=num_envs)
+            candidates.append(Candidate(f"{name} physics limit, {num_envs} envs", calls * num_envs, run_limit, []))
+            candidates.append(Candidate(f"{name} batched, {num_envs} envs", calls * num_envs, run_env, []))
+        groups.append((f"{robot.env_id} (velocity task)", candidates))
+    return groups
+
+
+def format_velocity_table(groups: list[tuple[str, list[Candidate]]]) -> str:
+    """One row per robot and env count: single vs v4 (first row), batched vs the physics limit."""
+    by_name = {c.name: c.median for _, group in groups for c in group}
+    lines = [f"{'robot':<13} {'single':>9} {'v4':>9} {'ratio':>6}   {'envs':>4} {'physics limit':>14} "
+             f"{'batched':>9} {'ratio':>6}",
+             f"{'':<13} {'(goal >= ' + format(VELOCITY_SINGLE_GOAL, '.1f') + ')':>26}   {'':>4} {'':>14} "
+             f"{'(goal >= ' + format(VELOCITY_BATCHED_GOAL, '.2f') + ')':>16}"]
+    for _, group in groups:
+        name = group[0].name.removesuffix(" single env")
+        single, reference = group[0].median, group[1].median
+        for i, num_envs in enumerate(VELOCITY_ENV_COUNTS):
+            limit = by_name[f"{name} physics limit, {num_envs} envs"]
+            batched = by_name[f"{name} batched, {num_envs} envs"]
+            head = f"{name:<13} {single:>9,.0f} {reference:>9,.0f} {single / reference:>6.2f}" if i == 0 else " " * 40
+            lines.append(f"{head}   {num_envs:>4} {limit:>14,.0f} {batched:>9,.0f} {batched / limit:>6.2f}")
+    return "\n".join(lines)
+
+
+_MEMORY_SCRIPT = """
+import os, sys, warnings
+import gymnasium, mujoco, numpy as np
+import safe_suite
+warnings.simplefilter("ignore")
+
+def resident():
+    with open("/proc/self/statm") as statm:
+        return int(statm.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+
+env_id, count, vector = sys.argv[1], int(sys.argv[2]), sys.argv[3] == "vector"
+def make():
+    if vector:
+        return gymnasium.make_vec(env_id, num_envs=count, vectorization_mode="vector_entry_point")
+    return gymnasium.make(env_id)
+make().reset(seed=0)  # imports and first-call caches before the count starts
+before = resident()
+envs = [make() for _ in range(1 if vector else count)]
+for env in envs:
+    env.reset(seed=0)
+    for _ in range(50):
+        env.step(env.action_space.sample())
+model = mujoco.mj_sizeModel(envs[0].unwrapped.model if not vector else envs[0].model)
+print((resident() - before - len(envs) * model) / count, model)
+"""
+
+
+def velocity_memory_lines(robots: list[str]) -> list[str]:
+    """Resident memory per env beyond its model (mj_sizeModel): 8 single envs, one batched env of
+    64, each measured in a fresh interpreter after 50 steps (Linux: /proc/self/statm)."""
+    import subprocess
+    import sys
+
+    from safe_suite.envs.velocity import ROBOTS
+
+    if not os.path.exists("/proc/self/statm"):
+        return ["(memory: /proc/self/statm is not available here)"]
+    lines = []
+    for name in robots:
+        measured = []
+        for count, kind in ((8, "single"), (64, "vector")):
+            result = subprocess.run([sys.executable, "-c", _MEMORY_SCRIPT, ROBOTS[name].env_id, str(count), kind],
+                                    capture_output=True, text=True, check=True)
+            measured.append([float(x) for x in result.stdout.split()[-2:]])
+        (single, model), (batched, _) = measured
+        lines.append(f"{name:<13} single env {single / 1e6:6.3f} MB, batched env {batched / 1e6:6.3f} MB per env "
+                     f"(goal <= 1 MB; model {model / 1e6:.2f} MB)")
+    return lines
+
+
+TABLES = ("envs", "recording", "velocity")
+
+
+def _names(text: str, allowed: Sequence[str], option: str) -> list[str]:
+    names = [name.strip() for name in text.split(",") if name.strip()]
+    unknown = [name for name in names if name not in allowed]
+    if not names or unknown:
+        raise ValueError(f"{option} {text!r}: expected a comma-separated list of {', '.join(allowed)}")
+    return names
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--rounds", type=int, default=5, help="interleaved rounds per candidate (median reported)")
     parser.add_argument("--scale", type=float, default=1.0, help="multiplies the steps per round")
+    parser.add_argument("--tables", default=",".join(TABLES),
+                        help=f"comma-separated tables to measure, of {', '.join(TABLES)} (default: all)")
+    parser.add_argument("--clock", choices=("wall", "cpu"), default="wall",
+                        help="clock of the envs and velocity tables. wall: elapsed time (default); cpu: the "
+                             "process's CPU time, all threads, steadier on a loaded machine (for a "
+                             "multi-threaded batch it counts work, not elapsed time)")
+    parser.add_argument("--robots", default=None,
+                        help="comma-separated robots of the velocity table (default: all six), "
+                             "e.g. hopper,half_cheetah")
 
 
 def run(args: argparse.Namespace) -> int:
+    from safe_suite.envs.velocity import ROBOTS
+
+    try:
+        tables = _names(args.tables, TABLES, "--tables")
+        robots = _names(args.robots, list(ROBOTS), "--robots") if args.robots is not None else list(ROBOTS)
+    except ValueError as error:
+        print(f"safe-suite perf: error: {error}")
+        return 2
     if args.rounds < 1 or not args.scale > 0:
         print("safe-suite perf: error: --rounds must be >= 1 and --scale > 0")
         return 2
     print(f"safe-suite perf: {args.rounds} interleaved rounds, median env-steps/s, {os.cpu_count()} CPUs, "
           f"mujoco {mujoco.__version__}, gymnasium {gymnasium.__version__}")
-    groups = build_candidates(args.scale)
-    measure(groups, args.rounds)
-    print(format_table(groups))
-    print()
-    print("ratios of medians, measured side by side in this run:")
-    for line in ratio_lines(groups):
-        print("  " + line)
-    print()
-    print(f"rerun recording overhead (same episodes plain vs recorded to .rrd, median of {args.rounds} "
-          f"interleaved rounds; goal <= {100 * RECORDING_OVERHEAD_GOAL:.0f}%):")
-    with tempfile.TemporaryDirectory() as folder:
-        cases = build_recording_cases(folder, args.scale)
-        measure_recording(cases, args.rounds)
-        print(format_recording_table(cases))
+    clock = time.process_time if args.clock == "cpu" else time.perf_counter
+    if "envs" in tables:
+        groups = build_candidates(args.scale)
+        measure(groups, args.rounds, clock)
+        print(format_table(groups))
+        print()
+        print("ratios of medians, measured side by side in this run:")
+        for line in ratio_lines(groups):
+            print("  " + line)
+        print()
+    if "recording" in tables:
+        print(f"rerun recording overhead (same episodes plain vs recorded to .rrd, median of {args.rounds} "
+              f"interleaved rounds; goal <= {100 * RECORDING_OVERHEAD_GOAL:.0f}%):")
+        with tempfile.TemporaryDirectory() as folder:
+            cases = build_recording_cases(folder, args.scale)
+            measure_recording(cases, args.rounds)
+            print(format_recording_table(cases))
+        print()
+    if "velocity" in tables:
+        groups = build_velocity_candidates(robots, args.scale)
+        measure(groups, args.rounds, clock)
+        print(f"velocity tasks: env steps/s ({args.clock} clock), medians of {args.rounds} interleaved rounds "
+              "(single: through gymnasium.make, random actions, resets included; batched: vector_entry_point, "
+              "NEXT_STEP autoreset, default threads; physics limit: bare mujoco.batch, the same trajectory)")
+        print(format_velocity_table(groups))
+        print("memory beyond the model, resident:")
+        for line in velocity_memory_lines(robots):
+            print("  " + line)
     return 0

@@ -11,6 +11,8 @@ import safe_suite
 from safe_suite.envs import SafeVectorEnv
 
 NUM_ENVS = 6
+CLASSIC_IDS = tuple(env_id for env_id in safe_suite.ENV_IDS if "Velocity" not in env_id)
+"""CartPole and Acrobot (two costs each); the velocity robots are checked in test_velocity.py."""
 
 
 def make_pair(env_id: str, mode: AutoresetMode):
@@ -28,7 +30,7 @@ def random_actions(space: gymnasium.Space, steps: int, seed: int) -> list:
     return [space.sample() for _ in range(steps)]
 
 
-@pytest.mark.parametrize("env_id", safe_suite.ENV_IDS)
+@pytest.mark.parametrize("env_id", CLASSIC_IDS)
 def test_batched_env_is_identical_to_sync_vector_env_of_single_envs_next_step(env_id):
     batched, sync = make_pair(env_id, AutoresetMode.NEXT_STEP)
     assert batched.metadata["autoreset_mode"] is AutoresetMode.NEXT_STEP
