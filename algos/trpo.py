@@ -15,7 +15,7 @@ from typing import NamedTuple, Optional, Protocol
 import numpy as np
 import torch
 
-from algos.networks import CriticEnsemble, Policy, flat_parameters, set_flat_parameters
+from algos.networks import CriticEnsemble, EnsembleRegression, Policy, flat_parameters, set_flat_parameters
 from algos.trust_region import backtracking_line_search, conjugate_gradient, fisher_vector_product, flat_grad
 
 
@@ -158,27 +158,137 @@ def trpo_step(policy: Policy, batch: PolicyBatch, target: StepTarget, max_kl: fl
     return StepInfo(surrogate_before, result.improvement, result.kl, result.fraction, projected)
 
 
+class FlatAdam:
+    """``torch.optim.Adam``'s update, op for op as its default (single-tensor) CPU path, on one flat tensor.
+
+    Why: the default Adam loops over the 2 x layers parameter tensors with ~7 small ops each; on the
+    critics' ~10,000 parameters (SafeHopperVelocity-v0) ``optimizer.step()`` took 260-390 us, the same
+    ops on one flat tensor 33-40 us (one thread, loaded machine). ``torch._fused_adam_`` on the flat
+    tensor would be ~12 us, but it is private and rounds differently (``Adam(fused=True)``: 3.7e-7 in
+    the parameters after one iteration); this update gives exactly torch's default Adam's float32
+    numbers on the same gradients. Only plain Adam: no weight decay, amsgrad or maximize.
+    """
+
+    def __init__(self, parameters: torch.Tensor, gradient: torch.Tensor, exp_avg: torch.Tensor,
+                 exp_avg_sq: torch.Tensor, step: float, lr: float, betas: tuple[float, float], eps: float):
+        self.parameters, self.gradient = parameters, gradient
+        self.exp_avg, self.exp_avg_sq = exp_avg, exp_avg_sq
+        self.step_count = float(step)
+        """Steps taken so far (torch keeps it as a float32 tensor; exact up to 2^24 steps)."""
+        self.lr, (self.beta1, self.beta2), self.eps = float(lr), (float(betas[0]), float(betas[1])), float(eps)
+        # Python-float operands become a tensor on every call; 0-dim tensors of the parameters' dtype
+        # are the same numbers (torch rounds the scalar to that dtype too) without that cost.
+        scalar = dict(dtype=parameters.dtype, device=parameters.device)
+        self._beta2 = torch.tensor(self.beta2, **scalar)
+        self._eps = torch.tensor(self.eps, **scalar)
+        self._bias_correction2_sqrt = torch.tensor(1.0, **scalar)
+        self._denom = torch.empty_like(parameters)
+
+    def step(self) -> None:
+        """One Adam step of :attr:`parameters` along :attr:`gradient` (Kingma & Ba 2015, Algorithm 1)."""
+        self.step_count += 1
+        self.exp_avg.lerp_(self.gradient, 1 - self.beta1)
+        self.exp_avg_sq.mul_(self._beta2).addcmul_(self.gradient, self.gradient, value=1 - self.beta2)
+        bias_correction1 = 1 - self.beta1 ** self.step_count
+        bias_correction2 = 1 - self.beta2 ** self.step_count
+        self._bias_correction2_sqrt.fill_(bias_correction2 ** 0.5)
+        torch.sqrt(self.exp_avg_sq, out=self._denom)
+        self._denom.div_(self._bias_correction2_sqrt).add_(self._eps)
+        self.parameters.addcdiv_(self.exp_avg, self._denom, value=-self.lr / bias_correction1)
+
+
+def _adam_settings(optimizer: torch.optim.Optimizer, parameters: list[torch.nn.Parameter]) -> dict:
+    """lr, betas and eps of a plain Adam over exactly ``parameters``; ValueError for anything else."""
+    groups = optimizer.param_groups
+    if not isinstance(optimizer, torch.optim.Adam) or len(groups) != 1 \
+            or [id(p) for p in groups[0]["params"]] != [id(p) for p in parameters]:
+        raise ValueError(f"fit_critics needs torch.optim.Adam(critics.parameters(), lr=...), one group over the "
+                         f"critics' parameters in order; got {type(optimizer).__name__} with {len(groups)} group(s)")
+    group = groups[0]
+    unsupported = [name for name in ("weight_decay", "amsgrad", "maximize", "differentiable") if group.get(name)]
+    if unsupported:
+        raise ValueError(f"fit_critics implements plain Adam; the critic optimizer sets {', '.join(unsupported)}: "
+                         f"build it as torch.optim.Adam(critics.parameters(), lr=critic_lr)")
+    lr, (beta1, beta2) = group["lr"], group["betas"]
+    return {"lr": float(lr), "betas": (float(beta1), float(beta2)), "eps": float(group["eps"])}
+
+
 def fit_critics(critics: CriticEnsemble, optimizer: torch.optim.Optimizer,
                 observations: torch.Tensor, targets: torch.Tensor, epochs: int, minibatch: int,
                 generator: torch.Generator) -> float:
     """Regress every critic on its targets, (B, K), with a few epochs of shuffled minibatches.
 
+    ``optimizer`` is a ``torch.optim.Adam`` over ``critics.parameters()``: it keeps the moments and
+    the step count (what checkpoints save and restore), and its lr, betas and eps are used; the
+    step itself is :class:`FlatAdam` on the gradient of :class:`EnsembleRegression`, the hand-written
+    forward and backward (see there for why). The result is autograd + ``optimizer.step()``'s up to
+    float32 rounding: the same minibatches (one ``randperm`` of ``generator`` an epoch, the last
+    minibatch short), the same loss (the sum over critics of each critic's MSE: the critics share no
+    parameter, so this trains each on its own loss), the same Adam.
+
+    Seconds per fit, one torch thread, median of 7 rounds, reference and new alternating on a shared
+    2-core machine (``python tests/test_networks_fit.py 7``; the reference is the autograd +
+    ``optimizer.step()`` fit this replaced), wall and CPU time agreeing:
+    SafeHopperVelocity-v0 (obs 11, 2 critics, (64, 64), 20,000 samples, 10 epochs of 128):
+    1.58 -> 0.29 s (5.5x; 0.18 ms a minibatch step); CartPole (obs 4, 3 critics, (128, 128), 4,000
+    samples, 5 epochs of 512): 0.156 -> 0.101 s (1.5x); Acrobot (obs 6, same): 0.168 -> 0.102 s
+    (1.6x). At (128, 128) and 512 samples a step is mostly the three (128 x 129) x (129 x 512)
+    batched products, which autograd runs too. Parameters after one fit differ from the reference's
+    by at most 4.2e-7 (Hopper) and 1.2e-7 (CartPole, Acrobot): the gradient's float32 rounding.
+
     Returns the mean squared error per critic over the batch before fitting (summed over critics).
     """
+    parameters = list(critics.parameters())
+    _adam_settings(optimizer, parameters)  # refuse an optimizer this does not implement before any work
     num_samples = observations.shape[0]
+    if targets.shape != (num_samples, critics.num_critics):
+        raise ValueError(f"targets must be (samples, critics) = ({num_samples}, {critics.num_critics}), "
+                         f"got {tuple(targets.shape)}")
     with torch.no_grad():
         loss_before = float((critics(observations) - targets).pow(2).mean(0).sum())
+    if epochs < 1 or num_samples == 0:
+        return loss_before  # no step: the optimizer's state stays as it is, as torch's would
+
+    regression = EnsembleRegression(critics, observations, targets)
+    adam = _flat_adam_from(optimizer, parameters, regression)
     for _ in range(epochs):
         order = torch.randperm(num_samples, generator=generator)
+        regression.shuffle(order)
         for start in range(0, num_samples, minibatch):
-            index = order[start:start + minibatch]
-            # Sum over critics of each critic's own MSE: the critics share no parameter, so this
-            # trains each on its own loss.
-            loss = (critics(observations[index]) - targets[index]).pow(2).mean(0).sum()
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            optimizer.step()
+            regression.minibatch_gradient(start, min(start + minibatch, num_samples))
+            adam.step()
+    regression.write_parameters()
+    _write_adam_state(optimizer, parameters, regression, adam)
     return loss_before
+
+
+def _flat_adam_from(optimizer: torch.optim.Optimizer, parameters: list[torch.nn.Parameter],
+                    regression: EnsembleRegression) -> FlatAdam:
+    """A FlatAdam on ``regression``'s flat parameters that starts from ``optimizer``'s state and settings."""
+    settings = _adam_settings(optimizer, parameters)
+    states = [optimizer.state[p] for p in parameters]
+    steps = {float(state["step"]) if state else 0.0 for state in states}
+    if len(steps) != 1:
+        raise ValueError(f"the critic optimizer's parameters are at different Adam steps {sorted(steps)}; "
+                         f"fit_critics expects one step count for all (a fresh or checkpointed Adam)")
+    moments = [regression.flatten([state[key] if state else torch.zeros_like(p) for state, p in zip(states, parameters)])
+               for key in ("exp_avg", "exp_avg_sq")]
+    return FlatAdam(regression.parameters, regression.gradient, *moments, steps.pop(), **settings)
+
+
+def _write_adam_state(optimizer: torch.optim.Optimizer, parameters: list[torch.nn.Parameter],
+                      regression: EnsembleRegression, adam: FlatAdam) -> None:
+    """``adam``'s moments and step back into ``optimizer``, as torch.optim.Adam keeps them (a float32 step)."""
+    for p, exp_avg, exp_avg_sq in zip(parameters, regression.unflatten(adam.exp_avg), regression.unflatten(adam.exp_avg_sq)):
+        state = optimizer.state[p]
+        if state:  # in place, as torch's own step updates them
+            state["step"].fill_(adam.step_count)
+            state["exp_avg"].copy_(exp_avg)
+            state["exp_avg_sq"].copy_(exp_avg_sq)
+        else:
+            step_dtype = torch.float64 if torch.get_default_dtype() == torch.float64 else torch.float32
+            optimizer.state[p] = {"step": torch.tensor(adam.step_count, dtype=step_dtype), "exp_avg": exp_avg,
+                                  "exp_avg_sq": exp_avg_sq}
 
 
 def standardize(advantages: np.ndarray, columns: Optional[slice] = None) -> np.ndarray:

@@ -26,7 +26,7 @@ import pytest
 import torch
 
 import algos.run_folder as run_folder
-from algos.config import ConfigError, TrainConfig
+from algos.config import ConfigError, TrainConfig, config_for_task
 from algos.run_folder import CorruptFile, FolderLock, FolderLocked, RunFolder, load_torch_file, save_torch_file
 from algos.train import TrainingError, train
 from safe_suite.bench.runner import Sweep, plan_bench
@@ -41,7 +41,9 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def small_config(**changes) -> TrainConfig:
-    return TrainConfig(**{**SMALL, "iterations": 3, **changes})
+    """A tiny run of the task's defaults (as the CLI builds it: ``config_for_task``)."""
+    values = {**SMALL, "iterations": 3, **changes}
+    return config_for_task(values.pop("env_id", "SafeCartPole-v0"), **values)
 
 
 def rows(folder: Path) -> list[dict[str, str]]:
