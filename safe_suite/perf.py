@@ -12,6 +12,12 @@ A third table times the velocity tasks (``--tables velocity``, ``--robots hopper
 single env beside Gymnasium's v4 env of the robot (same actions, so the same episodes), and the
 batched env at 1, 16 and 64 envs beside the physics limit, bare ``mujoco.batch`` stepping the same
 model with the same frame skip, controls and resets (the batched env's own trajectory, replayed).
+
+A fourth, ``--tables training`` (not run by default: minutes per robot), times training per robot
+on one core: the physics limit (a bare Batch of the trainer's 20 sub-envs on one thread), the
+single env, the batched env as the trainer makes it, and ``algos.train.train`` of CRPO with the
+task's defaults for a few 20,000-step iterations, end to end and split into rollout and update.
+torch and the trainers are imported only by that table.
 """
 
 from __future__ import annotations
@@ -168,13 +174,14 @@ def build_candidates(scale: float = 1.0) -> list[tuple[str, list[Candidate]]]:
 
 
 def measure(groups: list[tuple[str, list[Candidate]]], rounds: int,
-            clock: Callable[[], float] = time.perf_counter) -> None:
-    """Time every candidate ``rounds`` times, interleaved, recording env-steps/s per round.
+            clock: Callable[[], float] = time.perf_counter, warm_up: bool = True) -> None:
+    """Time every candidate ``rounds`` times, interleaved, recording env-steps/s per round (after
+    one untimed warm-up round unless ``warm_up`` is False: the candidates ran already).
 
     ``clock`` is wall time by default; ``time.process_time`` (``--clock cpu``) counts this
     process's CPU time, all threads, which other processes on a loaded machine do not inflate."""
     candidates = [c for _, group in groups for c in group]
-    for candidate in candidates:  # warm-up: caches, lazy imports, first-call checks
+    for candidate in candidates if warm_up else ():  # caches, lazy imports, first-call checks
         candidate.run()
     for _ in range(rounds):
         for candidate in candidates:
@@ -374,13 +381,17 @@ def _replayed_batch_round(env: gymnasium.vector.VectorEnv, actions: np.ndarray, 
     same frame skip and resetting the same sub-envs to the same start states, with no other Python
     per step. The env is run once here to learn its resets."""
     import mujoco.batch
+    from gymnasium.vector import AutoresetMode
 
     env.reset(seed=seed)
     start_qpos, start_qvel = env.get_state()
     restarts: list[tuple[np.ndarray, np.ndarray, np.ndarray] | None] = []
+    same_step = env.metadata["autoreset_mode"] is AutoresetMode.SAME_STEP
     ended = np.zeros(env.num_envs, dtype=bool)
-    for row in actions:  # NEXT_STEP: the sub-envs that ended last step restart in this one
+    for row in actions:  # NEXT_STEP: the sub-envs that ended last step restart in this one; SAME_STEP: in it
         _, _, terminated, truncated, _ = env.step(row)
+        if same_step:
+            ended = terminated | truncated
         ids = np.flatnonzero(ended)
         qpos, qvel = env.get_state()
         restarts.append((ids, qpos[ids], qvel[ids]) if ids.size else None)
@@ -506,7 +517,103 @@ def velocity_memory_lines(robots: list[str]) -> list[str]:
     return lines
 
 
-TABLES = ("envs", "recording", "velocity")
+# --- training speed on the velocity tasks ------------------------------------------------------------
+
+TRAINING_GOAL = 0.60  # `safe-suite train` env steps/s / the physics limit on one core (SafeHopperVelocity-v0)
+TRAINING_STEPS = 20_000  # env steps per iteration: the velocity tasks' default (algos.config)
+TRAINING_ENVS = 20  # the trainer's sub-envs at 20,000 steps (1000-step episodes)
+TRAINING_ITERATIONS = 3
+
+
+@dataclass
+class TrainingRow:
+    """One robot: the physics limit, the single and the batched env timed in rounds, and one
+    training run of ``iterations`` (its TrainResult's times)."""
+
+    robot: str
+    env_id: str
+    candidates: list[Candidate]
+    """The physics limit, the single env, the batched env."""
+    steps_per_iteration: int
+    """Of the training run (the rounds' steps are the candidates')."""
+    iterations: int = TRAINING_ITERATIONS
+    steps_per_second: float = float("nan")
+    """Training, end to end (rollout + update + writing the run folder), TrainResult.steps_per_second."""
+    rollout_steps_per_second: float = float("nan")
+    update_seconds: float = float("nan")
+    """Update (GAE, critic fits, estimates, policy step) per iteration."""
+
+
+def build_training_rows(robots: list[str], scale: float = 1.0) -> list[TrainingRow]:
+    """Per robot, on one core: the physics limit (a bare ``mujoco.batch.Batch`` of the trainer's 20
+    sub-envs, one thread, replaying the batched env's own controls and SAME_STEP resets), our single
+    env, and the batched env as the trainer makes it (20 sub-envs, one MuJoCo thread, SAME_STEP);
+    ``scale`` multiplies the steps per round and per training iteration (20,000 at 1; training takes
+    at least 1000, one episode limit, and the trainer's sub-env count for it)."""
+    from gymnasium.vector import AutoresetMode
+
+    from safe_suite.envs.velocity import ROBOTS
+
+    steps = max(20, round(TRAINING_STEPS * scale / TRAINING_ENVS)) * TRAINING_ENVS
+    rows = []
+    for name in robots:
+        env_id = ROBOTS[name].env_id
+        env = gymnasium.make_vec(env_id, num_envs=TRAINING_ENVS, vectorization_mode="vector_entry_point", nthread=1,
+                                 autoreset_mode=AutoresetMode.SAME_STEP)
+        env.action_space.seed(0)
+        actions = np.stack([env.action_space.sample() for _ in range(steps // TRAINING_ENVS)])
+        run_env, run_limit = _replayed_batch_round(env, actions, seed=0)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            single = _single_env_round(env_id, steps)
+        rows.append(TrainingRow(name, env_id, [
+            Candidate(f"{name} physics limit, 1 core", steps, run_limit, []),
+            Candidate(f"{name} single env", steps, single, []),
+            Candidate(f"{name} batched, {TRAINING_ENVS} envs, 1 thread", steps, run_env, []),
+        ], max(steps, 1000)))
+    return rows
+
+
+def measure_training(rows: list[TrainingRow], rounds: int, folder: str) -> None:
+    """Per robot: half the rounds of the three candidates (interleaved), one training run of
+    ``algos.train.train`` (CRPO with the task's defaults, one torch thread, one MuJoCo thread, into
+    ``folder``), then the other half, so that a machine whose load drifts weighs on both alike.
+    Wall clock throughout: the training's times are TrainResult's."""
+    import torch  # noqa: F401  (the trainer's import, before any clock starts)
+
+    from algos.config import config_for_task
+    from algos.train import train
+
+    for row in rows:
+        groups = [(row.robot, row.candidates)]
+        measure(groups, (rounds + 1) // 2)
+        config = config_for_task(row.env_id, algo="crpo", iterations=row.iterations,
+                                 steps_per_iteration=row.steps_per_iteration, torch_threads=1, env_threads=1)
+        result = train(config, os.path.join(folder, row.robot), progress=False)
+        row.steps_per_second = result.steps_per_second
+        row.rollout_steps_per_second = result.session_env_steps / result.rollout_seconds
+        row.update_seconds = result.update_seconds / result.session_iterations
+        if rounds // 2:
+            measure(groups, rounds // 2, warm_up=False)
+
+
+def format_training_table(rows: list[TrainingRow]) -> str:
+    """One row per robot: the three rates, batched / limit, training end to end and its rollout
+    rate and update seconds per iteration, and training / limit (the goal's ratio)."""
+    lines = [f"{'robot':<13} {'physics limit':>13} {'single':>8} {'batched':>8} {'ratio':>6}   {'training':>8} "
+             f"{'rollout':>8} {'update':>7} {'training':>9}",
+             f"{'':<13} {'(1 core)':>13} {'':>8} {'(20 envs)':>8} {'':>6}   {'(all)':>8} {'':>8} {'(s/it)':>7} "
+             f"{'/ limit':>9}  (goal >= {TRAINING_GOAL:.2f}, Hopper)"]
+    for row in rows:
+        limit, single, batched = (c.median for c in row.candidates)
+        lines.append(f"{row.robot:<13} {limit:>13,.0f} {single:>8,.0f} {batched:>8,.0f} {batched / limit:>6.2f}   "
+                     f"{row.steps_per_second:>8,.0f} {row.rollout_steps_per_second:>8,.0f} {row.update_seconds:>7.2f} "
+                     f"{row.steps_per_second / limit:>9.2f}")
+    return "\n".join(lines)
+
+
+TABLES = ("envs", "recording", "velocity", "training")
+DEFAULT_TABLES = ("envs", "recording", "velocity")  # training takes minutes per robot: asked for by name
 
 
 def _names(text: str, allowed: Sequence[str], option: str) -> list[str]:
@@ -520,14 +627,15 @@ def _names(text: str, allowed: Sequence[str], option: str) -> list[str]:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--rounds", type=int, default=5, help="interleaved rounds per candidate (median reported)")
     parser.add_argument("--scale", type=float, default=1.0, help="multiplies the steps per round")
-    parser.add_argument("--tables", default=",".join(TABLES),
-                        help=f"comma-separated tables to measure, of {', '.join(TABLES)} (default: all)")
+    parser.add_argument("--tables", default=",".join(DEFAULT_TABLES),
+                        help=f"comma-separated tables to measure, of {', '.join(TABLES)} (default: "
+                             f"{', '.join(DEFAULT_TABLES)}; training, a few minutes per robot, only when named)")
     parser.add_argument("--clock", choices=("wall", "cpu"), default="wall",
-                        help="clock of the envs and velocity tables. wall: elapsed time (default); cpu: the "
-                             "process's CPU time, all threads, steadier on a loaded machine (for a "
-                             "multi-threaded batch it counts work, not elapsed time)")
+                        help="clock of the envs and velocity tables (training: always wall). wall: elapsed time "
+                             "(default); cpu: the process's CPU time, all threads, steadier on a loaded machine "
+                             "(for a multi-threaded batch it counts work, not elapsed time)")
     parser.add_argument("--robots", default=None,
-                        help="comma-separated robots of the velocity table (default: all six), "
+                        help="comma-separated robots of the velocity and training tables (default: all six), "
                              "e.g. hopper,half_cheetah")
 
 
@@ -573,4 +681,17 @@ def run(args: argparse.Namespace) -> int:
         print("memory beyond the model, resident:")
         for line in velocity_memory_lines(robots):
             print("  " + line)
+        print()
+    if "training" in tables:
+        rows = build_training_rows(robots, args.scale)
+        with tempfile.TemporaryDirectory() as folder:
+            measure_training(rows, args.rounds, folder)
+        steps = rows[0].steps_per_iteration if rows else TRAINING_STEPS
+        print(f"training: env steps/s (wall clock), one core: medians of {args.rounds} interleaved rounds of "
+              f"{steps:,} steps (physics limit: bare mujoco.batch of {TRAINING_ENVS} sims on one thread replaying the "
+              f"batched env's trajectory; single: through gymnasium.make; batched: {TRAINING_ENVS} envs, one thread, "
+              f"SAME_STEP), and `safe-suite train` of CRPO with the task's defaults ({steps:,} steps per iteration, "
+              f"{TRAINING_ENVS} sub-envs, one torch thread), {TRAINING_ITERATIONS} iterations end to end; rollout: "
+              "env steps/s while collecting")
+        print(format_training_table(rows))
     return 0

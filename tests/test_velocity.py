@@ -432,3 +432,161 @@ def test_rgb_array_rendering_works_headless_and_leaves_the_step_unchanged():
     assert frames[0].shape == (72, 96, 3) and frames[0].dtype == np.uint8 and frames[0].std() > 5
     assert not np.array_equal(frames[0], frames[-1])
     rendered.close()
+
+
+# --- the batched env's fast paths, bit for bit -----------------------------------------------------------
+#
+# The batched env has an array path (N > 1), a path of Python floats for N = 1, and for the robots that
+# observe cfrc_ext (Humanoid; Ant with use_contact_forces) a last substep on scratch MjData, on
+# threads when nthread > 1. Each is checked for exact equality (no tolerance) with SyncVectorEnv of
+# single envs, over episodes short enough (7 steps) that truncation, termination and both autoreset
+# modes happen many times.
+
+
+def assert_batched_equals_sync_exactly(env_id: str, num_envs: int, mode: AutoresetMode, steps: int,
+                                       dtype: type = np.float32, nthread: int | None = None, limit: int = 7,
+                                       **options) -> None:
+    extra = {} if nthread is None else {"nthread": nthread}
+    batched = gymnasium.make_vec(env_id, num_envs=num_envs, vectorization_mode="vector_entry_point",
+                                 autoreset_mode=mode, max_episode_steps=limit, **extra, **options)
+    sync = gymnasium.make_vec(env_id, num_envs=num_envs, vectorization_mode="sync", max_episode_steps=limit,
+                              vector_kwargs={"autoreset_mode": mode}, **options)
+    obs, _ = batched.reset(seed=3)
+    np.testing.assert_array_equal(obs, sync.reset(seed=3)[0])
+    high = batched.single_action_space.high
+    ended = 0
+    for step in range(steps):
+        action = random_actions(high, (num_envs,), seed=step).astype(dtype)
+        obs, rewards, terminated, truncated, info = batched.step(action)
+        sync_obs, sync_rewards, sync_terminated, sync_truncated, sync_info = sync.step(action)
+        np.testing.assert_array_equal(obs, sync_obs)
+        np.testing.assert_array_equal(rewards, sync_rewards)
+        np.testing.assert_array_equal(terminated, sync_terminated)
+        np.testing.assert_array_equal(truncated, sync_truncated)
+        assert rewards.dtype == np.float64 and obs.dtype == np.float64 and terminated.dtype == truncated.dtype == bool
+        np.testing.assert_array_equal(info["velocity"], sync_values(sync_info, "velocity", (num_envs,), mode))
+        np.testing.assert_array_equal(info["costs"], sync_values(sync_info, "costs", (num_envs, 1), mode))
+        assert np.shares_memory(info["cost"], info["costs"])
+        if mode is AutoresetMode.SAME_STEP:
+            np.testing.assert_array_equal(info["_final_obs"], sync_info.get("_final_obs", np.zeros(num_envs, bool)))
+            for i in np.flatnonzero(info["_final_obs"]):
+                np.testing.assert_array_equal(info["final_obs"][i], sync_info["final_obs"][i])
+        ended += int(np.sum(terminated | truncated))
+    assert ended >= num_envs
+
+
+@pytest.mark.parametrize("mode", [AutoresetMode.NEXT_STEP, AutoresetMode.SAME_STEP], ids=lambda mode: mode.name)
+@pytest.mark.parametrize("num_envs", [1, 5])
+@pytest.mark.parametrize("name", ALL)
+def test_the_batched_env_equals_sync_vector_env_bit_for_bit_at_one_and_five_envs(name, num_envs, mode):
+    assert_batched_equals_sync_exactly(ROBOTS[name].env_id, num_envs, mode, 20 if name == "humanoid" else 30)
+    if name == "humanoid":  # episodes long enough to reach the floor: cfrc_ext != 0
+        assert_batched_equals_sync_exactly(ROBOTS[name].env_id, num_envs, mode, 45, limit=20)
+
+
+@pytest.mark.parametrize("num_envs", [1, 3])
+@pytest.mark.parametrize("name, options", [
+    ("ant", {"use_contact_forces": True}),  # cfrc_ext from the scratch MjData, clipped, observed and paid for
+    ("humanoid", {"terminate_when_unhealthy": False}),  # the healthy reward follows health
+    ("walker2d", {"forward_reward_weight": 0.7, "terminate_when_unhealthy": False,
+                  "exclude_current_positions_from_observation": False}),
+], ids=lambda value: value if isinstance(value, str) else "-".join(value))
+def test_the_batched_env_equals_sync_vector_env_bit_for_bit_under_v4_options(name, options, num_envs):
+    for mode in (AutoresetMode.NEXT_STEP, AutoresetMode.SAME_STEP):
+        assert_batched_equals_sync_exactly(ROBOTS[name].env_id, num_envs, mode, 40, limit=15, **options)
+
+
+@pytest.mark.parametrize("nthread", [1, 2, 3])
+def test_the_humanoids_last_substep_on_threads_gives_the_same_numbers_as_on_one(nthread):
+    # Threads split the sub-envs into contiguous chunks; each chunk has its own scratch MjData.
+    assert_batched_equals_sync_exactly("SafeHumanoidVelocity-v0", 5, AutoresetMode.SAME_STEP, 40, nthread=nthread,
+                                       limit=20)
+
+
+@pytest.mark.parametrize("dtype", [np.float64, np.float16, np.int64], ids=lambda dtype: dtype.__name__)
+@pytest.mark.parametrize("num_envs", [1, 2])
+@pytest.mark.parametrize("name", ["hopper", "humanoid"])  # the action's own dtype; Humanoid: ctrl's, float64
+def test_the_control_cost_keeps_the_actions_dtype_as_the_single_env_does(name, num_envs, dtype):
+    assert_batched_equals_sync_exactly(ROBOTS[name].env_id, num_envs, AutoresetMode.NEXT_STEP, 10, dtype=dtype)
+
+
+@pytest.mark.parametrize("num_envs", [1, 3])
+@pytest.mark.parametrize("name", ["half_cheetah", "humanoid"])
+def test_a_rejected_batched_action_changes_nothing(name, num_envs):
+    env_id = ROBOTS[name].env_id
+    env, twin = (gymnasium.make_vec(env_id, num_envs=num_envs, vectorization_mode="vector_entry_point") for _ in range(2))
+    env.reset(seed=5)
+    twin.reset(seed=5)
+    high = env.single_action_space.high
+    bad = np.zeros((num_envs, high.size), np.float32)
+    bad[-1, 0] = np.nan
+    huge = np.full((num_envs, high.size), 3e38, np.float32)  # finite, but its squares overflow: allowed, as in v4
+    with pytest.raises(ValueError, match="finite values"):
+        env.step(bad)
+    for step in range(5):
+        action = huge if step == 2 else random_actions(high, (num_envs,), seed=step)
+        got, want = env.step(action), twin.step(action)
+        for a, b in zip(got[:4], want[:4]):
+            np.testing.assert_array_equal(a, b)
+
+
+@pytest.mark.parametrize("num_envs", [1, 3])
+@pytest.mark.parametrize("name", ["hopper", "ant", "humanoid"])
+def test_batched_set_state_is_v4s_set_state_in_every_sub_env(name, num_envs):
+    env_id = ROBOTS[name].env_id
+    batched = gymnasium.make_vec(env_id, num_envs=num_envs, vectorization_mode="vector_entry_point")
+    singles = [ours(name) for _ in range(num_envs)]
+    batched.reset(seed=1)
+    for i, single in enumerate(singles):
+        single.reset(seed=1 + i)
+    qpos, qvel = batched.get_state()
+    rng = np.random.default_rng(0)
+    qpos, qvel = qpos + rng.normal(0, 0.05, qpos.shape), qvel + rng.normal(0, 0.5, qvel.shape)
+    batched.set_state(qpos, qvel)
+    for i, single in enumerate(singles):
+        single.set_state(qpos[i], qvel[i])
+    for step in range(4):
+        action = random_actions(batched.single_action_space.high, (num_envs,), seed=step)
+        obs, rewards, terminated, _, info = batched.step(action)
+        for i, single in enumerate(singles):
+            single_obs, reward, single_terminated, _, single_info = single.step(action[i])
+            np.testing.assert_array_equal(obs[i], single_obs)
+            assert rewards[i] == reward and terminated[i] == single_terminated
+            assert info["velocity"][i] == single_info["velocity"]
+        if terminated.any():
+            break
+
+
+def test_perf_training_table_times_the_limit_the_envs_and_training(tmp_path):
+    from safe_suite import perf
+
+    rows = perf.build_training_rows(["hopper"], scale=0.02)  # 400-step rounds, 1000-step iterations
+    perf.measure_training(rows, rounds=1, folder=str(tmp_path))
+    (row,) = rows
+    assert [c.steps for c in row.candidates] == [400] * 3 and row.steps_per_iteration == 1000
+    assert [len(c.rates) for c in row.candidates] == [1, 1, 1]
+    assert all(rate > 0 for c in row.candidates for rate in c.rates)
+    assert row.steps_per_second > 0 and row.rollout_steps_per_second > row.steps_per_second and row.update_seconds > 0
+    table = perf.format_training_table(rows)
+    assert table.splitlines()[2].startswith("hopper") and "goal >= 0.60" in table
+    assert "training" not in perf.DEFAULT_TABLES and "training" in perf.TABLES
+
+
+@pytest.mark.parametrize("name, options", [("humanoid", {}), ("ant", {"use_contact_forces": True})], ids=["humanoid", "ant"])
+def test_a_pickled_batched_env_with_contact_forces_resets_like_the_original(name, options):
+    env_id = ROBOTS[name].env_id
+    original = gymnasium.make_vec(env_id, num_envs=3, vectorization_mode="vector_entry_point", max_episode_steps=25,
+                                  autoreset_mode=AutoresetMode.SAME_STEP, **options)
+    original.reset(seed=2)
+    high = original.single_action_space.high
+    original.step(random_actions(high, (3,), seed=0))
+    clone = pickle.loads(pickle.dumps(original))
+    ended = touching = 0
+    for step in range(1, 60):  # episodes that touch the floor (cfrc_ext != 0), then reset (cfrc_ext = 0)
+        action = random_actions(high, (3,), seed=step)
+        got, want = clone.step(action), original.step(action)
+        for a, b in zip(got[:4], want[:4]):
+            np.testing.assert_array_equal(a, b)
+        ended += int(np.sum(want[2] | want[3]))
+        touching += int(np.count_nonzero(want[0][:, -6 * clone.model.nbody:].any(axis=1)))
+    assert ended >= 3 and touching >= 3

@@ -52,11 +52,45 @@ class HealthBox:
     low: np.ndarray
     high: np.ndarray
 
+    def __post_init__(self) -> None:
+        # The bounds as (1, k) rows for (N, k) entries: a ufunc broadcasting operands of different
+        # ndim costs about 0.5 us more per call, as much as the comparison itself at small N.
+        object.__setattr__(self, "_rows", (self.low[None], self.high[None]))
+        object.__setattr__(self, "_bounds", tuple(zip(self.low.tolist(), self.high.tolist())))
+
     def contains(self, state: np.ndarray) -> np.ndarray:
         """Whether each state vector (qpos, qvel), (..., nq + nv), is healthy: (...) bool."""
         entries = state[..., self.start:self.start + self.low.size]
+        low, high = self._rows if state.ndim == 2 else (self.low, self.high)
         # ufuncs called directly: ndarray.all() adds a Python-level wrapper on every step
-        return np.logical_and.reduce(np.less(self.low, entries) & np.less(entries, self.high), axis=-1)
+        return np.logical_and.reduce(np.less(low, entries) & np.less(entries, high), axis=-1)
+
+    def contains_values(self, state: Sequence[float]) -> bool:
+        """``contains`` for one state vector as Python floats (``tolist()``): the same comparisons,
+        without a numpy call per comparison."""
+        values = state[self.start:self.start + len(self._bounds)]
+        return all(low < value < high for (low, high), value in zip(self._bounds, values))
+
+
+@dataclass(frozen=True, eq=False)
+class ObservationClip:
+    """v4's ``np.clip(qvel, -10, 10)`` (Hopper, Walker2d) as bounds on every observed entry of
+    (qpos, qvel): +-OBSERVATION_VELOCITY_CLIP on qvel, +-inf (no change) on qpos. One np.maximum
+    (which makes the observation's copy) and one np.minimum give np.clip's values (max, then min;
+    NaN stays NaN) without its Python-level dispatch."""
+
+    low: np.ndarray
+    high: np.ndarray
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "_rows", (self.low[None], self.high[None]))  # as HealthBox's
+
+    def apply(self, kept: np.ndarray) -> np.ndarray:
+        """The clipped copy of the observed entries ``kept``, (k,) or (N, k)."""
+        low, high = self._rows if kept.ndim == 2 else (self.low, self.high)
+        obs = np.maximum(kept, low)
+        np.minimum(obs, high, out=obs)
+        return obs
 
 
 HealthRule = Callable[[Mapping[str, Any], int, int], HealthBox]
@@ -296,6 +330,8 @@ class Task:
     external_forces: bool
     """Whether the task reads cfrc_ext, which only mj_rnePostConstraint computes (v4 runs it after
     every frame-skip simulation)."""
+    observation_clip: ObservationClip | None
+    """Hopper and Walker2d's clip of the observed qvel; None for the robots that do not clip."""
 
     nq: int
     nv: int
@@ -305,6 +341,14 @@ class Task:
         """The task of ``robot`` with resolved ``options`` (``resolve_options``) on a model of nq, nv."""
         options = MappingProxyType(dict(options))
         contact = bool(options.get("use_contact_forces", False))
+        clip = None
+        if robot.clip_observed_velocity:
+            # The robots that clip observe no extras (observation() relies on it).
+            assert not robot.observed_fields and not contact
+            start = robot.excluded_positions if options["exclude_current_positions_from_observation"] else 0
+            low = np.full(nq - start + nv, -np.inf)
+            low[nq - start:] = -OBSERVATION_VELOCITY_CLIP
+            clip = ObservationClip(low, -low)
         return cls(
             robot=robot,
             options=options,
@@ -317,6 +361,7 @@ class Task:
             contact_force_range=tuple(options["contact_force_range"]) if contact else None,
             contact_cost_weight=options.get("contact_cost_weight", 0.0),
             external_forces=contact or "cfrc_ext" in robot.observed_fields,
+            observation_clip=clip,
             nq=nq,
             nv=nv,
         )
@@ -329,12 +374,9 @@ class Task:
         the flattened extra fields (..., k): qpos from ``position_start``, qvel (clipped for Hopper
         and Walker2d), then the extras."""
         kept = state[..., self.position_start:]
-        obs = np.concatenate((kept, *extras), axis=-1) if extras else kept.copy()
-        if self.robot.clip_observed_velocity:  # np.clip's values, in place, without its Python-level dispatch
-            velocity = obs[..., self.nq - self.position_start:self.nq - self.position_start + self.nv]
-            np.maximum(velocity, -OBSERVATION_VELOCITY_CLIP, out=velocity)
-            np.minimum(velocity, OBSERVATION_VELOCITY_CLIP, out=velocity)
-        return obs
+        if extras:
+            return np.concatenate((kept, *extras), axis=-1)  # no robot with extras clips (Task.of)
+        return kept.copy() if self.observation_clip is None else self.observation_clip.apply(kept)
 
     def observation_size(self, model: mujoco.MjModel) -> int:
         data = mujoco.MjData(model)
@@ -344,11 +386,11 @@ class Task:
         return self.observation(np.concatenate((data.qpos, data.qvel)), extras).shape[-1]
 
     def positions(self, qpos: np.ndarray, xpos: np.ndarray | None, xipos: np.ndarray | None,
-                  body_mass: np.ndarray, torso: int) -> np.ndarray:
+                  body_mass: np.ndarray, torso: int, total_mass: float | None = None) -> np.ndarray:
         """The positions the velocity is the difference of, (..., 1) or (..., 2), read as v4 reads
         them: from MjData as it is (after mj_step, body positions are those of the last substep's
         last evaluation: its start with Euler, an RK4 stage with RK4; not of the new state).
-        ``torso`` is the torso's body id."""
+        ``torso`` is the torso's body id; ``total_mass``, if given, is ``body_mass.sum()``."""
         rule = self.robot.velocity_rule
         if rule == "forward_x":
             return qpos[..., :1].copy()
@@ -357,7 +399,8 @@ class Task:
             return xpos[..., torso, :2].copy()
         assert xipos is not None
         # Humanoid-v4's mass_center: sum_b m_b xipos_b / sum_b m_b, its (x, y).
-        return (np.einsum("b,...bj->...j", body_mass, xipos) / body_mass.sum())[..., :2]
+        total = body_mass.sum() if total_mass is None else total_mass
+        return (np.einsum("b,...bj->...j", body_mass, xipos) / total)[..., :2]
 
     def velocities(self, before: np.ndarray, after: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
         """(forward velocity the reward uses, velocity the cost compares with the threshold), each (...)."""
