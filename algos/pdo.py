@@ -22,6 +22,16 @@ def dual_ascent(lambdas: np.ndarray, estimates: np.ndarray, limits: np.ndarray,
     return np.maximum(0.0, lambdas + dual_lr * (np.asarray(estimates) - np.asarray(limits)))
 
 
+def lagrangian_target(lambdas: np.ndarray) -> StepTarget:
+    """The step on (A_0 - sum_i lambda_i A_i) / (1 + sum_i lambda_i): PDO's, PID-Lagrangian's and PPO-Lag's."""
+    return StepTarget(np.concatenate([[1.0], -lambdas]) / (1.0 + lambdas.sum()), label="lagrangian")
+
+
+def lambda_columns(cost_names: Sequence[str], lambdas: np.ndarray) -> dict[str, float | str]:
+    """metrics.csv's ``lambda_<name>`` columns."""
+    return {f"lambda_{name}": float(value) for name, value in zip(cost_names, lambdas)}
+
+
 class PDOWeighting:
     """Lagrangian weights (1, -lambda_1, .., -lambda_p) / (1 + sum lambda), lambda by dual ascent."""
 
@@ -33,11 +43,10 @@ class PDOWeighting:
 
     def target(self, estimates: np.ndarray, rng: np.random.Generator) -> StepTarget:
         self.lambdas = dual_ascent(self.lambdas, estimates, self.cost_limits, self.dual_lr)
-        weights = np.concatenate([[1.0], -self.lambdas]) / (1.0 + self.lambdas.sum())
-        return StepTarget(weights, label="lagrangian")
+        return lagrangian_target(self.lambdas)
 
     def columns(self) -> dict[str, float | str]:
-        return {f"lambda_{name}": float(value) for name, value in zip(self.cost_names, self.lambdas)}
+        return lambda_columns(self.cost_names, self.lambdas)
 
     def state_dict(self) -> dict:
         return {"lambdas": [float(v) for v in self.lambdas]}

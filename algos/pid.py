@@ -35,6 +35,7 @@ from typing import Sequence
 
 import numpy as np
 
+from algos.pdo import lagrangian_target, lambda_columns
 from algos.trpo import StepTarget
 
 PID_KP = 0.1  # OmniSafe TRPOPID.yaml / CPPOPID.yaml, lagrange_cfgs.pid_kp
@@ -91,11 +92,10 @@ class PIDWeighting:
 
     def target(self, estimates: np.ndarray, rng: np.random.Generator) -> StepTarget:
         self.update(estimates)
-        weights = np.concatenate([[1.0], -self.lambdas]) / (1.0 + self.lambdas.sum())
-        return StepTarget(weights, label="lagrangian")
+        return lagrangian_target(self.lambdas)
 
     def columns(self) -> dict[str, float | str]:
-        return {f"lambda_{name}": float(value) for name, value in zip(self.cost_names, self.lambdas)}
+        return lambda_columns(self.cost_names, self.lambdas)
 
     def state_dict(self) -> dict:
         return {

@@ -35,6 +35,7 @@ import numpy as np
 import torch
 
 from algos.networks import Policy
+from algos.pdo import lagrangian_target, lambda_columns
 from algos.trpo import PolicyBatch, StepTarget
 
 PPO_CLIP = 0.2  # OmniSafe PPOLag.yaml, algo_cfgs.clip
@@ -164,11 +165,10 @@ class LagrangeWeighting:
 
     def target(self, estimates: np.ndarray, rng: np.random.Generator) -> StepTarget:
         self.update(estimates)
-        weights = np.concatenate([[1.0], -self.lambdas]) / (1.0 + self.lambdas.sum())
-        return StepTarget(weights, label="lagrangian")
+        return lagrangian_target(self.lambdas)
 
     def columns(self) -> dict[str, float | str]:
-        return {f"lambda_{name}": float(value) for name, value in zip(self.cost_names, self.lambdas)}
+        return lambda_columns(self.cost_names, self.lambdas)
 
     def state_dict(self) -> dict:
         return {"lambdas": self.lambdas.tolist(), "first_moment": self.first_moment.tolist(),

@@ -32,6 +32,23 @@ from safe_suite.envs.base import (
 from safe_suite.envs.cartpole import SafeCartPoleEnv
 
 
+def check_vector_arguments(num_envs: int, max_episode_steps: int | None,
+                           autoreset_mode: AutoresetMode | str) -> AutoresetMode:
+    """A batched env's ``num_envs``, ``max_episode_steps`` and ``autoreset_mode``, checked (one-line
+    ValueError); returns the autoreset mode. Shared with the velocity tasks' batched env."""
+    if int(num_envs) != num_envs or num_envs < 1:
+        raise ValueError(f"num_envs={num_envs!r} is invalid; expected an integer >= 1")
+    if max_episode_steps is None or max_episode_steps < 1:
+        raise ValueError(f"max_episode_steps={max_episode_steps!r} is invalid; expected an integer >= 1")
+    autoreset_mode = AutoresetMode(autoreset_mode)
+    if autoreset_mode not in (AutoresetMode.NEXT_STEP, AutoresetMode.SAME_STEP):
+        raise ValueError(
+            f"autoreset_mode={autoreset_mode!r} is not supported; expected AutoresetMode.NEXT_STEP "
+            "or AutoresetMode.SAME_STEP"
+        )
+    return autoreset_mode
+
+
 class SafeVectorEnv(VectorEnv):
     """N copies of one of the suite's tasks, batched in C.
 
@@ -70,16 +87,7 @@ class SafeVectorEnv(VectorEnv):
         autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
         nthread: int | None = None,
     ) -> None:
-        if int(num_envs) != num_envs or num_envs < 1:
-            raise ValueError(f"num_envs={num_envs!r} is invalid; expected an integer >= 1")
-        if max_episode_steps is None or max_episode_steps < 1:
-            raise ValueError(f"max_episode_steps={max_episode_steps!r} is invalid; expected an integer >= 1")
-        autoreset_mode = AutoresetMode(autoreset_mode)
-        if autoreset_mode not in (AutoresetMode.NEXT_STEP, AutoresetMode.SAME_STEP):
-            raise ValueError(
-                f"autoreset_mode={autoreset_mode!r} is not supported; expected AutoresetMode.NEXT_STEP "
-                "or AutoresetMode.SAME_STEP"
-            )
+        autoreset_mode = check_vector_arguments(num_envs, max_episode_steps, autoreset_mode)
         self.task = task
         self.num_envs = int(num_envs)
         self.continuous = bool(continuous)

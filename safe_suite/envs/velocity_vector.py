@@ -49,6 +49,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from safe_suite.envs.base import REAL_KINDS, finite_state_array, one_line_repr, validate_cost_limits
+from safe_suite.envs.vector import check_vector_arguments
 from safe_suite.envs.velocity import (
     COST_NAMES,
     DEFAULT_COST_LIMITS,
@@ -94,16 +95,7 @@ class SafeVelocityVectorEnv(VectorEnv):
         nthread: int | None = None,
         **options: Any,
     ) -> None:
-        if int(num_envs) != num_envs or num_envs < 1:
-            raise ValueError(f"num_envs={num_envs!r} is invalid; expected an integer >= 1")
-        if max_episode_steps is None or max_episode_steps < 1:
-            raise ValueError(f"max_episode_steps={max_episode_steps!r} is invalid; expected an integer >= 1")
-        autoreset_mode = AutoresetMode(autoreset_mode)
-        if autoreset_mode not in (AutoresetMode.NEXT_STEP, AutoresetMode.SAME_STEP):
-            raise ValueError(
-                f"autoreset_mode={autoreset_mode!r} is not supported; expected AutoresetMode.NEXT_STEP "
-                "or AutoresetMode.SAME_STEP"
-            )
+        autoreset_mode = check_vector_arguments(num_envs, max_episode_steps, autoreset_mode)
         self.robot = robot_named(robot)
         options = resolve_options(self.robot, options)
         self.num_envs = int(num_envs)
