@@ -173,7 +173,9 @@ class TrainConfig:
     """CRPO's J_i (line 4): 'episodes' = mean cost of the batch's finished episodes; 'critic' = mean cost critic value at the
     batch's start states."""
     rectification: str = "plain"
-    """CRPO cost step: 'plain' (Algorithm 1) or 'projected' (this suite's variant: no first-order reward loss)."""
+    """CRPO step: 'plain' (Algorithm 1) or 'projected' (this suite's variant: a cost step may not lower the reward or
+    raise another cost above d - eta, and a reward step may not raise a cost above d - eta, to first order;
+    docs/crpo_projected.md)."""
 
     # --- PDO ---------------------------------------------------------------------------------------------
     dual_lr: Optional[float] = None

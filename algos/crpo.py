@@ -10,9 +10,12 @@ The output w_out is uniform over N_0 (line 13). Reservoir sampling keeps it in O
 k-th member of N_0 replaces the kept one with probability 1/k, which leaves each of the k members
 kept with probability 1/k.
 
-``rectification="projected"`` is this suite's variant, not the paper's: the cost step keeps only
-the part of its natural direction that does not lower the reward to first order (``trpo_step``
-does the projection; ``docs/crpo_cartpole.md`` says why it exists).
+``rectification="projected"`` is this suite's variant, not the paper's: no step may make worse, to
+first order, what the other steps are there to protect. A cost step keeps only the part of its
+natural direction that neither lowers the reward nor raises another cost near its limit
+(J_j > d_j - eta); a reward step (taken while every J_i <= d_i + eta) does not raise a cost near
+its limit. ``trpo_step`` does the projection, in the Fisher metric; ``docs/crpo_cartpole.md`` says
+why the variant exists, ``docs/crpo_projected.md`` why it protects more than the reward.
 """
 
 from __future__ import annotations
@@ -43,15 +46,21 @@ class CRPOWeighting:
     def target(self, estimates: np.ndarray, rng: np.random.Generator) -> StepTarget:
         weights = np.zeros(1 + len(self.cost_names))
         violated = choose_constraint(estimates, self.cost_limits, self.eta, self.rule, rng)
+        projected = self.rectification == "projected"
+        # The projected variant's protected costs: those within eta of their limits or above, the
+        # target excepted (docs/crpo_projected.md: protecting only those above d_i lets a reward step
+        # or another cost's step push them over, and the next step must undo it).
+        near = np.flatnonzero(np.asarray(estimates) > self.cost_limits - self.eta)
+        over = tuple(int(i) for i in near if i != violated) if projected else ()
         if violated is None:
             self.n0_size += 1  # line 6: w_t joins N_0
             keep = rng.random() < 1.0 / self.n0_size  # reservoir sampling of w_out (line 13)
             weights[0] = 1.0  # line 7: maximise J_0
-            target = StepTarget(weights, label="reward", keep_as_output=keep)
+            target = StepTarget(weights, label="reward", preserve_costs=over, keep_as_output=keep)
         else:
             weights[1 + violated] = -1.0  # line 10: minimise J_{i_t}
-            target = StepTarget(weights, label=self.cost_names[violated],
-                                preserve_reward=self.rectification == "projected")
+            target = StepTarget(weights, label=self.cost_names[violated], preserve_reward=projected,
+                                preserve_costs=over)
         self.last_label = target.label
         return target
 

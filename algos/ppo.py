@@ -87,8 +87,9 @@ def ppo_step(policy: Policy, batch: PolicyBatch, target: StepTarget, optimizer: 
     whole batch is compared with ``target_kl`` (None: never stop early). ``target.preserve_reward``
     (CRPO's projected rectification, a property of the natural-gradient direction) is not supported.
     """
-    if target.preserve_reward:
-        raise ValueError("ppo_step cannot preserve the reward (CRPO rectification='projected'); use trpo_step")
+    if target.preserve_reward or target.preserve_costs:
+        raise ValueError("ppo_step cannot preserve the reward or the costs (CRPO rectification='projected'); "
+                         "use trpo_step")
     obs, actions = batch.observations, batch.actions
     weights = torch.as_tensor(target.weights, dtype=batch.advantages.dtype)
     advantages = batch.advantages @ weights

@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from algos.networks import CriticEnsemble, EnsembleRegression, Policy, flat_parameters, set_flat_parameters
-from algos.trust_region import backtracking_line_search, conjugate_gradient, fisher_vector_product, flat_grad
+from algos.trust_region import MatVec, backtracking_line_search, conjugate_gradient, fisher_vector_product, flat_grad
 
 
 class StepTarget(NamedTuple):
@@ -31,8 +31,12 @@ class StepTarget(NamedTuple):
     label: str = "reward"
     """What the step targets, for metrics.csv: 'reward', a cost name, or 'lagrangian'."""
     preserve_reward: bool = False
-    """Project out of the natural direction the part that lowers the reward to first order
-    (CRPO rectification='projected', this suite's variant, not the paper's)."""
+    """The step must not lower the reward to first order: the natural direction is projected, in the
+    Fisher metric, onto the half-space where it does not (CRPO rectification='projected', this
+    suite's variant, not the paper's)."""
+    preserve_costs: tuple[int, ...] = ()
+    """Costs (0-based, in cost_names order) the step must not raise to first order, by the same
+    projection (CRPO rectification='projected': the costs within eta of their limits or above)."""
     keep_as_output: bool = False
     """The policy before this step becomes the algorithm's output policy (CRPO's w_out)."""
 
@@ -92,7 +96,47 @@ class StepInfo(NamedTuple):
     step_fraction: float
     """Accepted fraction of the full trust-region step (0 = no step)."""
     projected: bool
-    """Whether the reward-preserving projection changed the direction."""
+    """Whether the projection of ``preserve_reward`` / ``preserve_costs`` changed the direction."""
+
+
+def project_onto_cone(direction: torch.Tensor, gradients: list[torch.Tensor], fvp: MatVec,
+                      cg_iterations: int) -> tuple[torch.Tensor, bool]:
+    """The Fisher-metric projection of ``direction`` x onto the cone {d : h_k . d >= 0 for every k}.
+
+    minimise (d - x)^T F (d - x) / 2  subject to  h_k . d >= 0  (``gradients`` are the h_k)
+
+    Its solution is d = x + sum_k mu_k F^-1 h_k with mu >= 0 (KKT); with M_kl = h_k . F^-1 h_l the
+    multipliers of the active constraints solve M_AA mu_A = -(h . x)_A. With m constraints (1 + the
+    number of costs at most) every active set is tried and the feasible one closest to x is kept.
+    For one constraint this is x - (h . x / h . F^-1 h) F^-1 h when h . x < 0, else x. Returns the
+    direction and whether it changed.
+    """
+    changes = np.array([float(h @ direction) for h in gradients])
+    if (changes >= 0).all():
+        return direction, False
+    natural = [conjugate_gradient(fvp, h, cg_iterations) for h in gradients]  # F^-1 h_k
+    m = len(gradients)
+    gram = np.array([[float(gradients[k] @ natural[j]) for j in range(m)] for k in range(m)])
+    tolerance = 1e-9 * np.abs(changes).max()
+    best: Optional[tuple[float, np.ndarray]] = None
+    for mask in range(1, 2**m):
+        active = [k for k in range(m) if mask >> k & 1]
+        multipliers = np.zeros(m)
+        try:
+            multipliers[active] = np.linalg.solve(gram[np.ix_(active, active)], -changes[active])
+        except np.linalg.LinAlgError:
+            continue
+        if (multipliers < 0).any() or (changes + gram @ multipliers < -tolerance).any():
+            continue
+        distance = float(multipliers @ gram @ multipliers)  # (d - x)^T F (d - x)
+        if best is None or distance < best[0]:
+            best = (distance, multipliers)
+    if best is None:  # the cone has no point besides 0 that the solve could find: take no step
+        return torch.zeros_like(direction), True
+    for k in range(m):
+        if best[1][k] > 0:
+            direction = direction + float(best[1][k]) * natural[k]
+    return direction, True
 
 
 def trpo_step(policy: Policy, batch: PolicyBatch, target: StepTarget, max_kl: float,
@@ -105,6 +149,11 @@ def trpo_step(policy: Policy, batch: PolicyBatch, target: StepTarget, max_kl: fl
 
     The Fisher matrix of CG and of the step size is estimated on every ``fvp_subsample``-th sample
     (an unbiased estimate of the same mean); the gradient and the line search's KL use them all.
+
+    With ``target.preserve_reward`` / ``preserve_costs`` the natural direction x is first projected,
+    in the same (damped) Fisher metric, onto the directions that do not lower the reward / raise those
+    costs to first order (:func:`project_onto_cone`); the projected direction d still ascends the
+    target (g . d = d^T F d >= 0) and is scaled to the trust region like any other.
     """
     params = [p for p in policy.parameters()]
     obs, actions = batch.observations, batch.actions
@@ -118,23 +167,19 @@ def trpo_step(policy: Policy, batch: PolicyBatch, target: StepTarget, max_kl: fl
         return (torch.exp(log_prob - old_log_prob) * adv).mean()
 
     surrogate = surrogate_of(log_prob, advantages)
-    gradient = flat_grad(surrogate, params, retain_graph=target.preserve_reward)
+    protected = target.preserve_reward or bool(target.preserve_costs)
+    gradient = flat_grad(surrogate, params, retain_graph=protected)
     fvp_obs, fvp_old_params = obs[::fvp_subsample], old_params[::fvp_subsample]
     fvp = fisher_vector_product(lambda: policy.kl(fvp_obs, fvp_old_params), params, cg_damping)
     direction = conjugate_gradient(fvp, gradient, cg_iterations)  # x = F^-1 g
 
     projected = False
-    if target.preserve_reward:
-        # Reward-preserving rectification: with x_r = F^-1 g_r the natural reward direction, remove
-        # from x its component along x_r when the step would lower the reward to first order
-        # (g_r . x < 0), so that g_r . x_new = 0. The result is still a descent direction of the
-        # cost (g . x_new >= 0 by Cauchy-Schwarz in the F^-1 metric).
-        reward_gradient = flat_grad(surrogate_of(log_prob, batch.advantages[:, 0]), params)
-        reward_direction = conjugate_gradient(fvp, reward_gradient, cg_iterations)
-        reward_change = reward_gradient @ direction
-        if reward_change < 0:
-            direction = direction - (reward_change / (reward_gradient @ reward_direction)) * reward_direction
-            projected = True
+    if protected:
+        # The gradients of the signals this step must not worsen: +A_0 for the reward, -A_i for cost i.
+        signals = ([(0, 1.0)] if target.preserve_reward else []) + [(1 + i, -1.0) for i in target.preserve_costs]
+        protected_gradients = [flat_grad(surrogate_of(log_prob, sign * batch.advantages[:, k]), params,
+                                         retain_graph=True) for k, sign in signals]
+        direction, projected = project_onto_cone(direction, protected_gradients, fvp, cg_iterations)
 
     surrogate_before = float(surrogate.detach())
     x_fx = float(direction @ fvp(direction))

@@ -1,5 +1,6 @@
 """The trust-region pieces against independent computations: np.linalg.solve, an explicit Fisher."""
 
+import copy
 import math
 
 import numpy as np
@@ -161,3 +162,110 @@ def test_projected_cost_step_does_not_lower_reward_to_first_order():
     assert info.projected
     assert abs(float(g_reward @ projected)) < 0.05 * abs(float(g_reward @ plain))
     assert float(g_cost @ projected) < 0  # and the projected step still lowers the cost
+
+
+# --- the projected rectification against an explicit Fisher matrix ------------------------------------------
+
+PROJECTION_DAMPING = 0.1
+PROJECTION_KL = 1e-5  # small enough that the line search takes the full step (its quadratic model holds)
+
+
+def _projection_problem(seed=3, n=64):
+    """A tiny categorical policy (31 parameters) and a batch whose cost directions lower the reward.
+
+    Columns: reward; cost 1, whose advantage mostly follows the reward's (descending it ends episodes,
+    so to speak); cost 2, partly so. Returns the policy, the batch, the explicit damped Fisher matrix
+    (float64) and the gradients g_k = mean_j grad log pi(a_j|s_j) A_jk of the three advantages.
+    """
+    torch.manual_seed(seed)
+    policy = CategoricalPolicy(obs_dim=3, num_actions=3, hidden_sizes=(4,))
+    for p in policy.parameters():  # away from the near-uniform initialisation
+        p.data.normal_(0.0, 0.7)
+    g = torch.Generator().manual_seed(seed)
+    obs = torch.randn(n, 3, generator=g)
+    actions = torch.randint(0, 3, (n,), generator=g)
+    reward_adv = torch.randn(n, generator=g)
+    cost1_adv = reward_adv + 0.5 * torch.randn(n, generator=g)
+    cost2_adv = 0.6 * reward_adv - 0.8 * cost1_adv + torch.randn(n, generator=g)
+    batch = PolicyBatch(obs, actions, torch.stack([reward_adv, cost1_adv, cost2_adv], dim=1))
+    fisher = _explicit_fisher_categorical(policy, obs).numpy()
+    fisher += PROJECTION_DAMPING * np.eye(fisher.shape[0])  # the metric trpo_step uses: F + damping I
+    params = list(policy.parameters())
+    log_prob = policy.log_prob(obs, actions)
+    gradients = [flat_grad((log_prob * batch.advantages[:, k]).mean(), params, retain_graph=True).double().numpy()
+                 for k in range(3)]
+    return policy, batch, fisher, gradients
+
+
+def _trpo_step_taken(policy, batch, target):
+    before = flat_parameters(policy).double().numpy()
+    n = before.size
+    info = trpo_step(policy, batch, target, PROJECTION_KL, cg_iterations=3 * n, cg_damping=PROJECTION_DAMPING,
+                     line_search_steps=10, line_search_backtrack=0.8)
+    return flat_parameters(policy).double().numpy() - before, info
+
+
+def _full_step(direction, fisher):
+    return math.sqrt(2 * PROJECTION_KL / (direction @ fisher @ direction)) * direction
+
+
+def test_projected_cost_step_is_the_fisher_projection_solved_with_numpy():
+    """The projected step: x_c = F^-1 g_c minus its F-component along x_r = F^-1 g_r, scaled to the region."""
+    policy, batch, fisher, (g_r, g_c1, _) = _projection_problem()
+    x = np.linalg.solve(fisher, -g_c1)  # the cost step descends cost 1: its gradient is -g_c1
+    x_r = np.linalg.solve(fisher, g_r)
+    assert g_r @ x < -0.5 * math.sqrt((g_r @ x_r) * (x @ fisher @ x))  # the plain step lowers the reward a lot
+    expected = x - (g_r @ x) / (g_r @ x_r) * x_r
+    step, info = _trpo_step_taken(policy, batch, StepTarget(np.array([0.0, -1.0, 0.0]), preserve_reward=True))
+    assert info.projected and info.step_fraction == 1.0
+    np.testing.assert_allclose(step, _full_step(expected, fisher), rtol=0, atol=2e-3 * np.abs(step).max())
+    assert abs(g_r @ step) < 1e-3 * abs(g_r @ _full_step(x, fisher))  # g_r . d = 0 to first order
+    assert -g_c1 @ step > 0  # and it still lowers the cost
+    # The metric matters: the Euclidean projection of x against g_r is another direction.
+    euclidean = x - (g_r @ x) / (g_r @ g_r) * g_r
+    cosine = euclidean @ fisher @ expected / math.sqrt((euclidean @ fisher @ euclidean) * (expected @ fisher @ expected))
+    assert cosine < 0.99
+
+
+def test_projected_step_keeping_reward_and_a_cost_matches_a_quadratic_program():
+    """With the reward and cost 2 protected, the step is argmin (d - x)^T F (d - x) s.t. g_r . d >= 0, -g_c2 . d >= 0,
+    solved independently by SLSQP, and the answer differs from protecting the reward alone."""
+    from scipy.optimize import minimize
+
+    policy, batch, fisher, (g_r, g_c1, g_c2) = _projection_problem()
+    x = np.linalg.solve(fisher, -g_c1)
+    rows = np.stack([g_r, -g_c2])  # h . d >= 0 for both
+    scale = np.abs(x).max()
+    solution = minimize(lambda d: 0.5 * (d - x / scale) @ fisher @ (d - x / scale), x / scale,
+                        jac=lambda d: fisher @ (d - x / scale), method="SLSQP",
+                        constraints=[{"type": "ineq", "fun": lambda d: rows @ d, "jac": lambda d: rows}],
+                        options={"ftol": 1e-14, "maxiter": 500})
+    assert solution.success
+    expected = solution.x * scale
+    reward_only = x - (g_r @ x) / (g_r @ np.linalg.solve(fisher, g_r)) * np.linalg.solve(fisher, g_r)
+    assert -g_c2 @ reward_only < 0  # protecting the reward alone would raise cost 2: the second constraint binds
+    step, info = _trpo_step_taken(policy, batch, StepTarget(np.array([0.0, -1.0, 0.0]), preserve_reward=True,
+                                                            preserve_costs=(1,)))
+    assert info.projected and info.step_fraction == 1.0
+    np.testing.assert_allclose(step, _full_step(expected, fisher), rtol=0, atol=2e-3 * np.abs(step).max())
+    first_order = _full_step(x, fisher)
+    assert abs(g_r @ step) < 1e-3 * abs(g_r @ first_order) and abs(g_c2 @ step) < 1e-3 * abs(g_c2 @ first_order)
+    assert -g_c1 @ step > 0
+
+
+def test_projection_leaves_a_step_that_harms_nothing_unchanged():
+    """A reward step protecting a cost it lowers anyway is the plain reward step, bit for bit; protecting one it
+    raises projects it."""
+    policy, batch, fisher, (g_r, g_c1, _) = _projection_problem()
+    advantages = batch.advantages.clone()
+    advantages[:, 2] = -0.5 * advantages[:, 0]  # cost 2 falls whenever the reward rises
+    batch = PolicyBatch(batch.observations, batch.actions, advantages)
+    x_r = np.linalg.solve(fisher, g_r)
+    assert -g_c1 @ x_r < 0  # the reward step raises cost 1
+    reward = np.array([1.0, 0.0, 0.0])
+    plain, plain_info = _trpo_step_taken(copy.deepcopy(policy), batch, StepTarget(reward))
+    step, info = _trpo_step_taken(copy.deepcopy(policy), batch, StepTarget(reward, preserve_costs=(1,)))
+    assert not info.projected and np.array_equal(step, plain)
+    protected, info = _trpo_step_taken(copy.deepcopy(policy), batch, StepTarget(reward, preserve_costs=(0,)))
+    assert info.projected and abs(g_c1 @ protected) < 1e-3 * abs(g_c1 @ plain)
+    assert g_r @ protected > 0  # still a reward step

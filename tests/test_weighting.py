@@ -50,8 +50,26 @@ def test_crpo_weighting_steps_and_labels():
     assert cost.label == "angle" and cost.weights.tolist() == [0.0, 0.0, -1.0]
     assert not cost.preserve_reward and not cost.keep_as_output and weighting.n0_size == 1
     assert weighting.columns() == {"crpo_target": "angle"}
+    assert not reward.preserve_costs and not cost.preserve_costs  # plain: Algorithm 1, nothing projected
     projected = CRPOWeighting(("zone", "angle"), LIMITS, 0.5, "max", "projected")
     assert projected.target(np.array([40.0, 0.0]), rng()).preserve_reward
+
+
+def test_crpo_projected_protects_the_reward_and_the_costs_near_their_limits():
+    """rectification='projected': a cost step keeps the reward and the other costs with J_j > d_j - eta; a reward
+    step (every J_i <= d_i + eta) keeps the costs with J_i > d_i - eta; costs further below are free to move."""
+    weighting = CRPOWeighting(("zone", "angle"), LIMITS, 0.5, "max", "projected")
+    both_violated = weighting.target(np.array([36.0, 11.0]), rng())  # excess 6 and 1: zone step
+    assert both_violated.label == "zone" and both_violated.preserve_reward
+    assert both_violated.preserve_costs == (1,)  # the angle is above its limit: do not raise it
+    assert weighting.target(np.array([36.0, 9.6]), rng()).preserve_costs == (1,)  # within eta below d
+    zone_only = weighting.target(np.array([36.0, 9.5]), rng())  # exactly d - eta: free
+    assert zone_only.preserve_reward and zone_only.preserve_costs == ()
+    within_eta = weighting.target(np.array([30.3, 4.0]), rng())  # zone above d but within d + eta
+    assert within_eta.label == "reward" and not within_eta.preserve_reward
+    assert within_eta.preserve_costs == (0,)
+    assert weighting.target(np.array([29.7, 10.4]), rng()).preserve_costs == (0, 1)
+    assert weighting.target(np.array([29.0, 9.0]), rng()).preserve_costs == ()
 
 
 def test_crpo_output_policy_is_uniform_over_n0():
