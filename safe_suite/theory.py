@@ -33,7 +33,7 @@ from algos import tabular
 
 METHODS = {"crpo": "CRPO-NPG", "primal-dual": "primal-dual NPG"}
 
-#: The issue's acceptance for CRPO-NPG at the largest T (8 states, 3 actions, 2 constraints, gamma 0.9).
+#: The bounds CRPO-NPG is held to at the largest T (8 states, 3 actions, 2 constraints, gamma 0.9).
 ACCEPT_RELATIVE_GAP = 0.02
 ACCEPT_VIOLATION = 0.02
 ACCEPT_SLOPE = -0.4
@@ -122,7 +122,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="folder for theory.png (and theory.json) (default: runs/theory)")
     parser.add_argument("--json", action="store_true", help="also write the numbers to OUT/theory.json")
     parser.add_argument("--check", action="store_true",
-                        help="exit 1 unless CRPO meets the issue's acceptance at the largest T "
+                        help="exit 1 unless CRPO meets these bounds at the largest T "
                              f"(relative gap <= {ACCEPT_RELATIVE_GAP}, violation <= {ACCEPT_VIOLATION}, "
                              f"slopes <= {ACCEPT_SLOPE})")
     parser.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
@@ -219,10 +219,10 @@ def format_table(summary: dict[str, dict], num_cmdps: int) -> str:
     return "\n".join(lines).rstrip()
 
 
-def acceptance(summary: dict[str, dict]) -> tuple[bool, str]:
-    """The issue's check on CRPO at the largest T: every CMDP's gap and violation, and both slopes."""
+def check_bounds(summary: dict[str, dict]) -> tuple[bool, str]:
+    """CRPO at the largest T against the bounds above: every CMDP's gap and violation, and both slopes."""
     if "crpo" not in summary:
-        return True, "acceptance: not checked (CRPO not run)"
+        return True, "CRPO bounds: not checked (CRPO not run)"
     block = summary["crpo"]
     last = block["rows"][-1]
     checks = [
@@ -235,7 +235,7 @@ def acceptance(summary: dict[str, dict]) -> tuple[bool, str]:
          f"violation slope {block['violation_slope']:+.2f} <= {ACCEPT_SLOPE}"),
     ]
     passed = all(ok for ok, _ in checks)
-    text = "CRPO acceptance (issue 6): " + ("PASS" if passed else "FAIL") + "\n" + "\n".join(
+    text = "CRPO against its bounds: " + ("PASS" if passed else "FAIL") + "\n" + "\n".join(
         f"  [{'ok' if ok else 'FAIL'}] {what}" for ok, what in checks)
     return passed, text
 
@@ -324,7 +324,7 @@ def run(args: argparse.Namespace) -> int:
                      f"({done_work / total_work:.0%} of the work)")
 
     summary = summarise(records, args.methods, args.iterations)
-    passed, verdict = acceptance(summary)
+    passed, verdict = check_bounds(summary)
     print(format_table(summary, len(cmdps)))
     print()
     print(verdict)

@@ -49,6 +49,24 @@ def check_vector_arguments(num_envs: int, max_episode_steps: int | None,
     return autoreset_mode
 
 
+def sub_env_generators(seed: int | Sequence[int | None] | None, num_envs: int,
+                       current: list[np.random.Generator] | None) -> list[np.random.Generator]:
+    """Each sub-env's generator after ``reset(seed=...)``: an int seed gives sub-env i ``seed + i``, a
+    sequence one seed each, None keeps the current generators (fresh ones on the first reset), as N
+    single envs seeded that way would draw. Shared with the velocity tasks' batched env."""
+    if seed is None:
+        if current is not None:
+            return current
+        seeds: Sequence[int | None] = [None] * num_envs
+    elif isinstance(seed, (int, np.integer)):
+        seeds = [int(seed) + i for i in range(num_envs)]
+    else:
+        seeds = list(seed)
+        if len(seeds) != num_envs:
+            raise ValueError(f"reset got {len(seeds)} seeds; expected one per sub-env ({num_envs})")
+    return [seeding.np_random(s)[0] for s in seeds]
+
+
 class SafeVectorEnv(VectorEnv):
     """N copies of one of the suite's tasks, batched in C.
 
@@ -144,16 +162,7 @@ class SafeVectorEnv(VectorEnv):
         self, *, seed: int | Sequence[int | None] | None = None, options: dict[str, Any] | None = None
     ) -> tuple[np.ndarray, dict[str, Any]]:
         """Reset every sub-env; an int seed gives sub-env i the seed ``seed + i``."""
-        if seed is None:
-            seeds: Sequence[int | None] = [None] * self.num_envs
-        elif isinstance(seed, (int, np.integer)):
-            seeds = [int(seed) + i for i in range(self.num_envs)]
-        else:
-            seeds = list(seed)
-            if len(seeds) != self.num_envs:
-                raise ValueError(f"reset got {len(seeds)} seeds; expected one per sub-env ({self.num_envs})")
-        if seed is not None or self._rngs is None:
-            self._rngs = [seeding.np_random(s)[0] for s in seeds]
+        self._rngs = sub_env_generators(seed, self.num_envs, self._rngs)
         self._batch.reset()
         self._reset_sub_envs(np.arange(self.num_envs))
         self._needs_reset[:] = False

@@ -44,12 +44,11 @@ import mujoco
 import mujoco.batch
 import numpy as np
 from gymnasium import spaces
-from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from safe_suite.envs.base import REAL_KINDS, finite_state_array, one_line_repr, validate_cost_limits
-from safe_suite.envs.vector import check_vector_arguments
+from safe_suite.envs.vector import check_vector_arguments, sub_env_generators
 from safe_suite.envs.velocity import (
     COST_NAMES,
     DEFAULT_COST_LIMITS,
@@ -275,16 +274,7 @@ class SafeVelocityVectorEnv(VectorEnv):
         self, *, seed: int | Sequence[int | None] | None = None, options: dict[str, Any] | None = None
     ) -> tuple[np.ndarray, dict[str, Any]]:
         """Reset every sub-env; an int seed gives sub-env i the seed ``seed + i``."""
-        if seed is None:
-            seeds: Sequence[int | None] = [None] * self.num_envs
-        elif isinstance(seed, (int, np.integer)):
-            seeds = [int(seed) + i for i in range(self.num_envs)]
-        else:
-            seeds = list(seed)
-            if len(seeds) != self.num_envs:
-                raise ValueError(f"reset got {len(seeds)} seeds; expected one per sub-env ({self.num_envs})")
-        if seed is not None or self._rngs is None:
-            self._rngs = [seeding.np_random(s)[0] for s in seeds]
+        self._rngs = sub_env_generators(seed, self.num_envs, self._rngs)
         self._reset_sub_envs(np.arange(self.num_envs))
         self._restarting = None
         return self._observations(), {}
