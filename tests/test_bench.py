@@ -145,6 +145,27 @@ def test_summary_matches_a_hand_computation(tmp_path):
     assert summary.wall_time.mean == 60.0
 
 
+def test_report_window_and_min_return_column_count_seeds_by_hand(tmp_path, capsys):
+    # seed 0 ends at return 50 feasible over the last 2 iterations but not over the last 4; seed 1 at 10.
+    write_run(tmp_path, ENV, "crpo", 0, returns=[0.0, 0.0, 50.0, 50.0], costs=[(90.0, 0.0)] * 2 + [(10.0, 0.0)] * 2)
+    write_run(tmp_path, ENV, "crpo", 1, returns=[10.0] * 4, costs=[(0.0, 0.0)] * 4)
+    (summary,) = report.summarize(report.load_bench(tmp_path).runs, window=2)
+    assert summary.final_return.mean == pytest.approx(30.0)
+    assert summary.feasible_fraction == 1.0
+    assert summary.steps_per_second.mean == pytest.approx(4000 / 8.0)  # 1000 steps and 2 s per iteration
+    assert main(["report", str(tmp_path), "--window", "2", "--min-return", "40"]) == 0
+    table = capsys.readouterr().out
+    assert "last 2 iterations" in table and "feasible & return >= 40" in table
+    assert " 1/2 " in table and "500" in table
+    assert json.loads((tmp_path / "summary.json").read_text())["window"] == 2
+    assert main(["report", str(tmp_path), "--window", "4", "--min-return", "40"]) == 0
+    assert " 0/2 " in capsys.readouterr().out  # over 4 iterations seed 0 is infeasible (zone 50 > 30)
+    with pytest.raises(SystemExit) as exit_info:
+        main(["report", str(tmp_path), "--window", "0"])
+    assert exit_info.value.code == 2
+    assert "expected a positive integer, got '0'" in capsys.readouterr().err
+
+
 def test_a_sweep_figure_takes_the_default_run_and_figure_one_leaves_multi_valued_sweeps_out(tmp_path):
     flat = dict(returns=[1.0] * 3, costs=[(0.0, 0.0)] * 3)
     write_run(tmp_path, ENV, "crpo", 0, eta=0.5, **flat)

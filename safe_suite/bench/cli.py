@@ -10,7 +10,7 @@ import time
 from pathlib import Path
 
 from algos.config import ALGORITHMS, PAPER_ALGORITHMS, ConfigError
-from safe_suite.bench.report import report_command
+from safe_suite.bench.report import WINDOW, report_command
 from safe_suite.bench.runner import (
     BenchInterrupted,
     LocalExecutor,
@@ -176,13 +176,29 @@ def _progress_bar(total: int, initial: int, quiet: bool):
     return tqdm(total=total, initial=initial, unit="it", desc="bench", dynamic_ncols=True, file=sys.stderr)
 
 
+def _positive_int(text: str) -> int:
+    """argparse type: an integer >= 1."""
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
+    return value
+
+
 def add_report_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("folder", metavar="DIR", help="a bench folder (made by safe-suite bench)")
     parser.add_argument("--claims", action="store_true",
                         help="also check the paper's claims (a)-(e) on the folder's crpo / pdo variants and sweeps")
     parser.add_argument("--partial", action="store_true",
                         help="exit 0 even when some run folders are not counted (they are listed under the table)")
+    parser.add_argument("--window", type=_positive_int, default=WINDOW, metavar="N",
+                        help=f"iterations averaged into a run's final return and costs (default {WINDOW})")
+    parser.add_argument("--min-return", type=float, default=None, metavar="R",
+                        help="add a column counting the seeds that end feasible with a final return >= R")
 
 
 def run_report_command(args: argparse.Namespace) -> int:
-    return report_command(args.folder, partial=args.partial, claims=args.claims)
+    return report_command(args.folder, partial=args.partial, claims=args.claims, window=args.window,
+                          min_return=args.min_return)

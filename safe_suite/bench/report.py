@@ -166,6 +166,8 @@ class GroupSummary:
     seeds_kept_feasible: int
     steps_to_feasible: Statistic
     wall_time: Statistic
+    steps_per_second: Statistic
+    """Env steps per second of wall time, per run (training included)."""
     per_seed: list[dict[str, Any]] = field(default_factory=list)
 
 
@@ -363,6 +365,7 @@ def summarize(runs: Sequence[RunData], window: int = WINDOW) -> list[GroupSummar
                 "feasible": bool(np.all(final_costs <= np.asarray(limits) + 1e-12)),
                 "steps_to_feasible": steps_to_kept_feasibility(run, window),
                 "wall_time": run.wall_time,
+                "steps_per_second": float(run.env_steps[-1]) / run.wall_time if run.wall_time > 0 else float("nan"),
             })
         kept = [s["steps_to_feasible"] for s in per_seed if not math.isnan(s["steps_to_feasible"])]
         summaries.append(GroupSummary(
@@ -378,6 +381,7 @@ def summarize(runs: Sequence[RunData], window: int = WINDOW) -> list[GroupSummar
             seeds_kept_feasible=len(kept),
             steps_to_feasible=Statistic.of(kept),
             wall_time=Statistic.of([s["wall_time"] for s in per_seed]),
+            steps_per_second=Statistic.of([s["steps_per_second"] for s in per_seed]),
             per_seed=per_seed,
         ))
     return summaries
@@ -395,23 +399,33 @@ def _format_iterations(summary: GroupSummary) -> str:
     return str(summary.iterations) if longest == summary.iterations else f"{summary.iterations}-{longest}"
 
 
-def format_table(summaries: Sequence[GroupSummary], window: int = WINDOW) -> str:
-    """The terminal table: one block per env, one row per variant."""
+def _format_target(summary: GroupSummary, min_return: float) -> str:
+    """``k/n``: the seeds that end feasible with a final return of at least ``min_return``."""
+    hits = sum(s["feasible"] and s["final_return"] >= min_return for s in summary.per_seed)
+    return f"{hits}/{summary.seeds}"
+
+
+def format_table(summaries: Sequence[GroupSummary], window: int = WINDOW, min_return: Optional[float] = None) -> str:
+    """The terminal table: one block per env, one row per variant; with ``min_return``, a column that
+    counts the seeds ending feasible with at least that return."""
     blocks = []
     for env_id in dict.fromkeys(s.env_id for s in summaries):
         rows = [s for s in summaries if s.env_id == env_id]
         names = list(rows[0].final_costs)
         header = ["variant", "seeds", "iters", "return"]
         header += [f"{n} (d={rows[0].cost_limits[n]:g})" for n in names]
-        header += ["feasible", "steps to feasible (kept)", "wall s/run"]
+        header += ["feasible"] + ([f"feasible & return >= {min_return:g}"] if min_return is not None else [])
+        header += ["steps to feasible (kept)", "wall s/run", "steps/s"]
         table = [header]
         for s in rows:
             table.append([
                 s.variant, str(s.seeds), _format_iterations(s), s.final_return.format(),
                 *[s.final_costs[n].format() for n in names],
                 f"{s.feasible_fraction:.0%}",
+                *([_format_target(s, min_return)] if min_return is not None else []),
                 _format_steps(s.steps_to_feasible, s.seeds_kept_feasible, s.seeds),
                 f"{s.wall_time.mean:,.0f}",
+                "n/a" if math.isnan(s.steps_per_second.mean) else f"{s.steps_per_second.mean:,.0f}",
             ])
         widths = [max(len(row[i]) for row in table) for i in range(len(header))]
         lines = [f"{env_id}: mean ± std over seeds of the last {window} iterations"]
@@ -461,12 +475,12 @@ def _clean(value: Any) -> Any:
 
 
 def write_summaries(folder: Path, summaries: Sequence[GroupSummary],
-                    not_counted: Sequence[NotCounted] = ()) -> tuple[Path, Path]:
+                    not_counted: Sequence[NotCounted] = (), window: int = WINDOW) -> tuple[Path, Path]:
     """``summary.json`` (everything, per seed too, and the folders not counted) and ``summary.csv``
     (one row per env and variant)."""
     json_path, csv_path = folder / SUMMARY_JSON, folder / SUMMARY_CSV
     document = {
-        "window": WINDOW,
+        "window": window,
         "groups": [_clean(asdict(s)) for s in summaries],
         "not_counted": [{"run": n.label, "state": n.state, "reason": n.reason} for n in not_counted],
     }
@@ -477,7 +491,8 @@ def write_summaries(folder: Path, summaries: Sequence[GroupSummary],
     writer.writerow(
         ["env", "variant", "seeds", "iterations", "env_steps", "return_mean", "return_std"]
         + [f"cost_{n}_{k}" for n in all_names for k in ("mean", "std", "limit")]
-        + ["feasible_fraction", "seeds_kept_feasible", "steps_to_feasible_mean", "wall_time_mean"]
+        + ["feasible_fraction", "seeds_kept_feasible", "steps_to_feasible_mean", "wall_time_mean",
+           "steps_per_second_mean"]
     )
     for s in summaries:
         cost_cells = []
@@ -490,7 +505,8 @@ def write_summaries(folder: Path, summaries: Sequence[GroupSummary],
             [s.env_id, s.variant, s.seeds, s.iterations, s.env_steps, s.final_return.mean, s.final_return.std]
             + cost_cells
             + [s.feasible_fraction, s.seeds_kept_feasible,
-               "" if math.isnan(s.steps_to_feasible.mean) else s.steps_to_feasible.mean, s.wall_time.mean]
+               "" if math.isnan(s.steps_to_feasible.mean) else s.steps_to_feasible.mean, s.wall_time.mean,
+               "" if math.isnan(s.steps_per_second.mean) else s.steps_per_second.mean]
         )
     atomic_write_text(csv_path, buffer.getvalue())
     return json_path, csv_path
@@ -718,12 +734,16 @@ class BenchReport:
     figures: list[Path]
     partial: bool = False
     """True when the caller accepts a report with runs not counted (``--partial``)."""
+    window: int = WINDOW
+    """Iterations averaged into a run's final return and costs."""
+    min_return: Optional[float] = None
+    """When set, the table counts the seeds ending feasible with at least this return."""
 
     @property
     def table(self) -> str:
         """The table, then the extended runs and the folders not counted."""
         notes = format_notes(self.runs, self.not_counted)
-        return format_table(self.summaries) + ("\n\n" + notes if notes else "")
+        return format_table(self.summaries, self.window, self.min_return) + ("\n\n" + notes if notes else "")
 
     @property
     def exit_code(self) -> int:
@@ -731,7 +751,8 @@ class BenchReport:
         return 1 if self.not_counted and not self.partial else 0
 
 
-def build_report(folder: str | os.PathLike, partial: bool = False) -> BenchReport:
+def build_report(folder: str | os.PathLike, partial: bool = False, window: int = WINDOW,
+                 min_return: Optional[float] = None) -> BenchReport:
     """Read a bench folder; write its summaries and figures; return what was counted and what not.
 
     Raises FileNotFoundError when ``folder`` is not a folder, NothingToReport (a FileNotFoundError)
@@ -748,21 +769,22 @@ def build_report(folder: str | os.PathLike, partial: bool = False) -> BenchRepor
                                   f"folder(s) not counted (listed above)", contents.not_counted)
         raise NothingToReport(f"{folder} holds no run folders (expected <env>/<variant>/seed_<k>/, as safe-suite "
                               f"bench writes them)")
-    summaries = summarize(contents.runs)
-    write_summaries(folder, summaries, contents.not_counted)
+    summaries = summarize(contents.runs, window)
+    write_summaries(folder, summaries, contents.not_counted, window)
     figures = plot_figures(folder, contents.runs)
-    return BenchReport(folder, contents.runs, contents.not_counted, summaries, figures, partial)
+    return BenchReport(folder, contents.runs, contents.not_counted, summaries, figures, partial, window, min_return)
 
 
 def report_command(folder: str | os.PathLike, partial: bool = False, claims: bool = False,
-                   name: str = "safe-suite report") -> int:
-    """``safe-suite report DIR [--partial] [--claims]``: print the report; return the exit status.
+                   name: str = "safe-suite report", window: int = WINDOW, min_return: Optional[float] = None) -> int:
+    """``safe-suite report DIR [--partial] [--claims] [--window N] [--min-return R]``: print the report;
+    return the exit status.
 
     0: every folder counted (or ``partial``); 1: some folder not counted (listed under the table),
     no run counted at all, or the summaries could not be written; 2: ``folder`` is not a folder.
     """
     try:
-        report = build_report(folder, partial)
+        report = build_report(folder, partial, window, min_return)
     except NothingToReport as error:
         if error.not_counted:
             print(format_notes([], error.not_counted))
