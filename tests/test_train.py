@@ -12,7 +12,7 @@ import pytest
 import torch
 
 import algos.train as train_module
-from algos.config import TrainConfig
+from algos.config import ALGORITHMS, VELOCITY_ENV_IDS, TrainConfig, config_for_task
 from algos.run_folder import load_torch_file
 from algos.train import NonFiniteError, TrainingError, train
 from safe_suite.cli import main
@@ -270,3 +270,38 @@ def test_the_defaults_table_resolves_per_env_id_and_set_overrides_it():
 
     run = plan_bench(Path("b"), ["SafeHopperVelocity-v0"], ["crpo"], 1, 1, ["critic_lr=0.002"])[0]
     assert (run.config.steps_per_iteration, run.config.critic_lr, run.config.eta) == (20_000, 0.002, 2.0)
+
+
+# --- the velocity tasks -----------------------------------------------------------------------------
+
+VELOCITY_TINY = ["--steps-per-iteration", "1000", "--set", "hidden_sizes=16", "--set", "critic_epochs=1",
+                 "--set", "ppo_epochs=1", "--set", "cg_iterations=3"]
+
+
+@pytest.mark.parametrize("env_id", VELOCITY_ENV_IDS)
+@pytest.mark.parametrize("algo", ALGORITHMS)
+def test_each_algorithm_trains_on_each_velocity_task_through_the_cli(tmp_path, capsys, env_id, algo):
+    status, out, err = _cli(capsys, "train", "--algo", algo, "--env", env_id, "--iterations", "2",
+                            "--out", str(tmp_path / "run"), "--quiet", *VELOCITY_TINY)
+    assert status == 0, err
+    rows = read_rows(tmp_path / "run" / "metrics.csv")
+    assert len(rows) == 2 and list(rows[0])[3:5] == ["return", "cost_velocity"]
+    assert all(0.0 <= float(r["cost_velocity"]) <= 1000.0 for r in rows)
+    config = json.loads((tmp_path / "run" / "config.json").read_text())
+    # The velocity row's defaults, with the command line's overrides on top.
+    assert config["gae_lambda"] == 0.95 and config["eta"] == 2.0 and config["hidden_sizes"] == [16]
+    assert config["cost_limits"] == [25.0] and config["steps_per_iteration"] == 1000
+
+
+def test_a_velocity_run_is_deterministic_and_resumes_exactly(tmp_path):
+    config = config_for_task("SafeHopperVelocity-v0", algo="pdo", iterations=3, steps_per_iteration=2000,
+                             num_envs=2, hidden_sizes=(16,), critic_epochs=2, cg_iterations=5)
+    train(config, tmp_path / "a", progress=False)
+    train(config, tmp_path / "b", progress=False)
+    full = without_wall_time(read_rows(tmp_path / "a" / "metrics.csv"))
+    assert full == without_wall_time(read_rows(tmp_path / "b" / "metrics.csv"))
+    with pytest.raises(KeyboardInterrupt):
+        train(config, tmp_path / "split", recorder=_StopAfter(1), progress=False)
+    train(config, tmp_path / "split", resume=True, progress=False)
+    assert without_wall_time(read_rows(tmp_path / "split" / "metrics.csv")) == full
+    assert len({r["return"] for r in full}) == 3  # the policy moved
