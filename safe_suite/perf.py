@@ -2,7 +2,9 @@
 
 Every candidate runs the same number of steps per round; rounds are interleaved (candidate A,
 B, C, A, B, C, ...) so that a noisy, shared machine slows them alike, and the table reports the
-median over rounds. Ratios are taken between medians measured in this one run.
+median over rounds. Ratios are taken between medians measured in this one run. The CartPole and
+Acrobot batched envs (256 sub-envs) are also timed beside their physics limit: a bare
+``mujoco.batch`` replaying the env's own controls and restarts, as the velocity table does.
 
 A second table times rerun recording: the same episodes (same reset seeds, same actions) run
 plain and recorded through ``safe_suite.recording`` into a ``.rrd`` file (buffered, sent with
@@ -39,6 +41,7 @@ import safe_suite  # noqa: F401  (registers the ids)
 from safe_suite.envs.base import load_model
 
 VECTOR_ENVS = 256
+DISCRETE_BATCHED_GOAL = 0.85  # CartPole / Acrobot batched env / bare mujoco.batch on the same controls and restarts
 
 
 @dataclass
@@ -101,6 +104,15 @@ def _vector_round(env: gymnasium.vector.VectorEnv, calls: int, seed: int = 0) ->
     return run
 
 
+def _replayed_discrete_round(env_id: str, calls: int, seed: int = 0) -> tuple[Callable[[], None], Callable[[], None]]:
+    """A batched env of ``VECTOR_ENVS`` sub-envs on random actions and its physics limit (the same
+    controls and restarts on a bare Batch), as the velocity table measures them."""
+    env = gymnasium.make_vec(env_id, num_envs=VECTOR_ENVS, vectorization_mode="vector_entry_point")
+    rng = np.random.default_rng(seed)
+    actions = rng.integers(env.single_action_space.n, size=(calls, env.num_envs))
+    return _replayed_batch_round(env, actions, seed, reset_rows=False)
+
+
 def build_candidates(scale: float = 1.0) -> list[tuple[str, list[Candidate]]]:
     """The table's groups of candidates; ``scale`` multiplies the steps per round."""
     single_steps = max(1000, int(20_000 * scale))
@@ -122,6 +134,8 @@ def build_candidates(scale: float = 1.0) -> list[tuple[str, list[Candidate]]]:
     )
     acrobot_sync = gymnasium.make_vec("SafeAcrobot-v0", num_envs=VECTOR_ENVS, vectorization_mode="sync")
     sync_calls = max(4, vector_calls // 10)
+    cartpole_env, cartpole_limit = _replayed_discrete_round("SafeCartPole-v0", vector_calls)
+    acrobot_env, acrobot_limit = _replayed_discrete_round("SafeAcrobot-v0", vector_calls // 4)
     return [
         (
             "CartPole, single env through gymnasium.make",
@@ -145,6 +159,8 @@ def build_candidates(scale: float = 1.0) -> list[tuple[str, list[Candidate]]]:
                     sync_calls * VECTOR_ENVS,
                     _vector_round(cartpole_sync, sync_calls),
                 ),
+                candidate("SafeCartPole-v0 batched, replayed", vector_calls * VECTOR_ENVS, cartpole_env),
+                candidate("CartPole physics limit (bare mujoco.batch)", vector_calls * VECTOR_ENVS, cartpole_limit),
             ],
         ),
         (
@@ -168,6 +184,8 @@ def build_candidates(scale: float = 1.0) -> list[tuple[str, list[Candidate]]]:
                     max(2, sync_calls // 4) * VECTOR_ENVS,
                     _vector_round(acrobot_sync, max(2, sync_calls // 4)),
                 ),
+                candidate("SafeAcrobot-v0 batched, replayed", vector_calls * VECTOR_ENVS // 4, acrobot_env),
+                candidate("Acrobot physics limit (bare mujoco.batch)", vector_calls * VECTOR_ENVS // 4, acrobot_limit),
             ],
         ),
     ]
@@ -208,6 +226,10 @@ def ratio_lines(groups: list[tuple[str, list[Candidate]]]) -> list[str]:
         f"{ratio('SafeAcrobot-v0 batched (vector_entry_point)', 'SafeAcrobot-v0 SyncVectorEnv'):6.2f}",
         f"Acrobot batched / raw mj_step loop:                         "
         f"{ratio('SafeAcrobot-v0 batched (vector_entry_point)', 'raw mj_step, acrobot.xml'):6.2f}",
+        f"CartPole batched / physics limit, {VECTOR_ENVS} envs (goal >= {DISCRETE_BATCHED_GOAL:.2f}): "
+        f"{ratio('SafeCartPole-v0 batched, replayed', 'CartPole physics limit (bare mujoco.batch)'):6.2f}",
+        f"Acrobot batched / physics limit, {VECTOR_ENVS} envs (goal >= {DISCRETE_BATCHED_GOAL:.2f}):  "
+        f"{ratio('SafeAcrobot-v0 batched, replayed', 'Acrobot physics limit (bare mujoco.batch)'):6.2f}",
     ]
 
 
@@ -374,12 +396,15 @@ VELOCITY_BATCHED_GOAL = 0.80  # batched env / bare mujoco.batch stepping (the ph
 VELOCITY_STEPS = {"hopper": 1000, "walker2d": 1000, "half_cheetah": 2000, "swimmer": 2000, "ant": 800, "humanoid": 300}
 
 
-def _replayed_batch_round(env: gymnasium.vector.VectorEnv, actions: np.ndarray, seed: int) -> tuple[
-        Callable[[], None], Callable[[], None]]:
+def _replayed_batch_round(env: gymnasium.vector.VectorEnv, actions: np.ndarray, seed: int,
+                          reset_rows: bool = True) -> tuple[Callable[[], None], Callable[[], None]]:
     """The batched env's round (reset with ``seed``, then ``actions``) and the physics limit: a bare
     ``mujoco.batch.Batch`` of the same model and thread count stepping the same controls with the
     same frame skip and resetting the same sub-envs to the same start states, with no other Python
-    per step. The env is run once here to learn its resets."""
+    per step. The env is run once here to learn its resets. An env with ``action_controls`` (the
+    CartPole and Acrobot batched envs: discrete actions) gives the controls its actions set;
+    ``reset_rows=False`` restarts a sub-env by writing its qpos and qvel alone, as those envs do,
+    without ``Batch.reset`` of its row."""
     import mujoco.batch
     from gymnasium.vector import AutoresetMode
 
@@ -403,6 +428,9 @@ def _replayed_batch_round(env: gymnasium.vector.VectorEnv, actions: np.ndarray, 
         for row in actions:
             step(row)
 
+    to_controls = getattr(env, "action_controls", None)
+    controls = actions if to_controls is None else np.stack([to_controls(row) for row in actions])
+
     batch = mujoco.batch.Batch(env.model, env.num_envs, nthread=env.nthread)
     qpos_rows, qvel_rows, ctrl_rows = batch.bind("qpos"), batch.bind("qvel"), batch.bind("ctrl")
     frame_skip, no_stage = env.frame_skip, mujoco.mjtStage.mjSTAGE_NONE
@@ -410,12 +438,13 @@ def _replayed_batch_round(env: gymnasium.vector.VectorEnv, actions: np.ndarray, 
     def run_limit() -> None:
         batch.reset(stage=no_stage)
         qpos_rows[:], qvel_rows[:] = start_qpos, start_qvel
-        for row, restart in zip(actions, restarts):
+        for row, restart in zip(controls, restarts):
             ctrl_rows[:] = row
             batch.step(nstep=frame_skip)
             if restart is not None:
                 ids, qpos, qvel = restart
-                batch.reset(ids, stage=no_stage)
+                if reset_rows:
+                    batch.reset(ids, stage=no_stage)
                 qpos_rows[ids], qvel_rows[ids] = qpos, qvel
 
     return run_env, run_limit

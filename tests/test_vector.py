@@ -131,3 +131,22 @@ def test_step_before_reset_and_bad_construction_are_clear_errors():
         SafeVectorEnv(safe_suite.envs.SafeCartPoleEnv, 0, max_episode_steps=200)
     with pytest.raises(ValueError, match="autoreset_mode"):
         SafeVectorEnv(safe_suite.envs.SafeCartPoleEnv, 2, max_episode_steps=200, autoreset_mode=AutoresetMode.DISABLED)
+
+
+def test_perf_envs_table_times_the_batched_envs_beside_their_physics_limit():
+    from safe_suite import perf
+
+    groups = perf.build_candidates(scale=0.01)
+    perf.measure(groups, rounds=1, warm_up=False)
+    lines = perf.ratio_lines(groups)
+    limits = [line for line in lines if "physics limit" in line]
+    assert len(limits) == 2 and all(float(line.split()[-1]) > 0 for line in limits)
+
+
+def test_action_controls_are_what_step_sets():
+    env = gymnasium.make_vec("SafeCartPole-v0", num_envs=3, vectorization_mode="vector_entry_point")
+    env.reset(seed=0)
+    controls = env.action_controls(np.array([0, 1, 1]))
+    env.step(np.array([0, 1, 1]))
+    assert controls.shape == (3, 1) and np.array_equal(controls, env._ctrl)
+    assert env.get_state()[0].shape == (3, 2) and env.frame_skip == 1

@@ -126,7 +126,10 @@ class SafeVectorEnv(VectorEnv):
         self._discrete_controls = np.array(task.DISCRETE_CONTROLS)
 
         self.model = load_model(task.MODEL_FILE)
-        self._nthread = min(os.cpu_count() or 1, self.num_envs) if nthread is None else int(nthread)
+        self.frame_skip = 1
+        """MuJoCo steps per env step (the task's timestep is its dt)."""
+        self.nthread = min(os.cpu_count() or 1, self.num_envs) if nthread is None else int(nthread)
+        """Threads of the batch's steps."""
         self._build_batch()
         self._elapsed_steps = np.zeros(self.num_envs, dtype=np.int64)
         self._needs_reset = np.zeros(self.num_envs, dtype=bool)
@@ -134,7 +137,7 @@ class SafeVectorEnv(VectorEnv):
 
     def _build_batch(self) -> None:
         """Make the batch of ``num_envs`` simulations of ``self.model`` and the views into its state rows."""
-        self._batch = mujoco.batch.Batch(self.model, self.num_envs, nthread=self._nthread)
+        self._batch = mujoco.batch.Batch(self.model, self.num_envs, nthread=self.nthread)
         self._qpos = self._batch.bind("qpos")
         self._qvel = self._batch.bind("qvel")
         self._ctrl = self._batch.bind("ctrl")
@@ -206,6 +209,10 @@ class SafeVectorEnv(VectorEnv):
         # Finite actions beyond +-1 are clipped, as the actuator's ctrlrange clamps them.
         return np.clip(array[:, 0].astype(np.float64), -1.0, 1.0)
 
+    def action_controls(self, actions: Any) -> np.ndarray:
+        """The actuator controls (N, nu) that ``step(actions)`` sets (checked as ``step`` checks them)."""
+        return self._controls(actions)[:, None]
+
     def _bad_actions(self, actions: Any, expected: str) -> str:
         return f"actions {one_line_repr(actions)} are not in the action space {self.action_space}: expected {expected}"
 
@@ -254,6 +261,10 @@ class SafeVectorEnv(VectorEnv):
         qvel = finite_state_array("qvel", qvel, self._qvel.shape)
         self._qpos[:] = qpos
         self._qvel[:] = qvel
+
+    def get_state(self) -> tuple[np.ndarray, np.ndarray]:
+        """Copies of every sub-env's joint positions (N, nq) and velocities (N, nv)."""
+        return self._qpos.copy(), self._qvel.copy()
 
     def close_extras(self, **kwargs: Any) -> None:
         self._batch = None  # type: ignore[assignment]
