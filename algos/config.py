@@ -27,6 +27,7 @@ CPO_COST_UNITS = ("episode", "omnisafe")
 CRPO_RULES = ("max", "random", "first")
 CRPO_ESTIMATES = ("episodes", "critic")
 RECTIFICATIONS = ("plain", "projected")
+DUAL_OPTIMIZERS = ("sgd", "adam")
 
 # Bounds on sizes, so that a config read from a file cannot ask for tens of GB (a (128, 128) network
 # has 17k parameters; 4096-wide layers already hold 16M each).
@@ -181,6 +182,10 @@ class TrainConfig:
     dual_lr: Optional[float] = None
     """PDO dual step: lambda_i <- max(0, lambda_i + dual_lr (J_i - d_i)); unset = the task family's (CartPole 0.005 and
     Acrobot 0.0005, the paper's; velocity tasks 0.05)."""
+    dual_optimizer: str = "sgd"
+    """PDO's multiplier update: 'sgd' (the dual step above, the paper's) or 'adam' (OmniSafe's Lagrange, so PDO becomes
+    its TRPOLag: one Adam step of lagrange_lr on -lambda_i (J_i - d_i) from lagrange_init, weights over 1 + sum lambda;
+    dual_lr unused)."""
 
     # --- CPO (Achiam et al. 2017; algos/cpo.py) -------------------------------------------------------------
     cpo_cost_units: str = "episode"
@@ -202,9 +207,10 @@ class TrainConfig:
     ppo_max_grad_norm: Optional[float] = 40.0
     """PPO-Lag: clip the policy gradient's norm per minibatch; none = off (OmniSafe max_grad_norm)."""
     lagrange_lr: float = 0.035
-    """PPO-Lag: Adam learning rate of the multipliers on J_i - d_i (OmniSafe lagrange_cfgs.lambda_lr)."""
+    """PPO-Lag, and PDO with dual_optimizer 'adam': Adam learning rate of the multipliers on J_i - d_i (OmniSafe
+    lagrange_cfgs.lambda_lr)."""
     lagrange_init: float = 0.001
-    """PPO-Lag: initial multipliers (OmniSafe lagrangian_multiplier_init)."""
+    """PPO-Lag, and PDO with dual_optimizer 'adam': initial multipliers (OmniSafe lagrangian_multiplier_init)."""
 
     # --- PID-Lagrangian (Stooke, Achiam & Abbeel 2020, Algorithm 2; algos/pid.py) --------------------------
     pid_kp: float = 0.1
@@ -267,6 +273,8 @@ class TrainConfig:
                f"one of {', '.join(CRPO_ESTIMATES)}", self.crpo_estimate)
         _check(self.rectification in RECTIFICATIONS, "rectification",
                f"one of {', '.join(RECTIFICATIONS)}", self.rectification)
+        _check(self.dual_optimizer in DUAL_OPTIMIZERS, "dual_optimizer",
+               f"one of {', '.join(DUAL_OPTIMIZERS)}", self.dual_optimizer)
         if self.dual_lr is not None:
             _check(math.isfinite(self.dual_lr) and self.dual_lr >= 0, "dual_lr",
                    "a non-negative number", self.dual_lr)

@@ -266,12 +266,12 @@ def build_state(config: TrainConfig, venv) -> TrainingState:
     if config.algo == "crpo":
         weighting: WeightingRule = CRPOWeighting(venv.cost_names, limits, config.eta,
                                                  config.crpo_rule, config.rectification)
-    elif config.algo == "pdo":
+    elif config.algo == "pdo" and config.dual_optimizer == "sgd":
         weighting = PDOWeighting(venv.cost_names, limits, float(config.dual_lr))
     elif config.algo == "trpo-pid":
         weighting = PIDWeighting(venv.cost_names, limits, config.pid_kp, config.pid_ki, config.pid_kd,
                                  config.pid_delay, config.pid_p_ema, config.pid_d_ema, config.pid_init)
-    elif config.algo == "ppo-lag":
+    elif config.algo == "ppo-lag" or (config.algo == "pdo" and config.dual_optimizer == "adam"):
         weighting = LagrangeWeighting(venv.cost_names, limits, config.lagrange_lr, config.lagrange_init)
     else:  # trpo; cpo takes its constraints in its own step
         weighting = RewardOnly(num_costs)

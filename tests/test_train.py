@@ -12,7 +12,7 @@ import pytest
 import torch
 
 import algos.train as train_module
-from algos.config import ALGORITHMS, VELOCITY_ENV_IDS, TrainConfig, config_for_task
+from algos.config import ALGORITHMS, VELOCITY_ENV_IDS, ConfigError, TrainConfig, config_for_task
 from algos.run_folder import load_torch_file
 from algos.train import NonFiniteError, TrainingError, train
 from safe_suite.cli import main
@@ -305,3 +305,18 @@ def test_a_velocity_run_is_deterministic_and_resumes_exactly(tmp_path):
     train(config, tmp_path / "split", resume=True, progress=False)
     assert without_wall_time(read_rows(tmp_path / "split" / "metrics.csv")) == full
     assert len({r["return"] for r in full}) == 3  # the policy moved
+
+
+def test_pdo_with_adam_multipliers_is_omnisafes_lagrange_and_sgd_the_papers_dual_step(tmp_path):
+    # Limits of 0: every random-policy batch violates both, so the first multiplier update is known
+    # by hand: Adam's first step moves by exactly its lr, the paper's by dual_lr x (J - d).
+    for optimizer in ("adam", "sgd"):
+        config = small_config(algo="pdo", iterations=1, cost_limits=(0.0, 0.0), dual_optimizer=optimizer,
+                              lagrange_lr=0.035, lagrange_init=0.001, dual_lr=0.01)
+        train(config, tmp_path / optimizer, progress=False)
+        (row,) = read_rows(tmp_path / optimizer / "metrics.csv")
+        for name in ("zone", "angle"):
+            expected = 0.001 + 0.035 if optimizer == "adam" else 0.01 * float(row[f"cost_{name}"])
+            assert float(row[f"cost_{name}"]) > 0 and float(row[f"lambda_{name}"]) == pytest.approx(expected)
+    with pytest.raises(ConfigError, match="dual_optimizer must be one of sgd, adam"):
+        small_config(algo="pdo", dual_optimizer="rmsprop").validate()
