@@ -243,3 +243,14 @@ def test_a_killed_local_worker_fails_only_its_run_and_a_fresh_worker_takes_the_r
     # Resuming the killed run later works as for any unfinished run.
     (again,) = runner.LocalExecutor(jobs=1).run_all([runs[0]], lambda: None)
     assert again.status == "finished" and runner.is_finished(runs[0])
+
+
+def test_a_cost_panel_far_above_its_limit_is_log_scaled_above_the_limit(tmp_path):
+    write_run(tmp_path, ENV, "trpo", 0, returns=[1.0] * 3, costs=[(300.0, 1.0)] * 3)  # zone 10x its limit of 30
+    write_run(tmp_path, ENV, "crpo", 0, returns=[1.0] * 3, costs=[(29.0, 1.0)] * 3)
+    runs = report.load_bench(tmp_path).runs
+    figure = report.draw_figure("t", {"crpo": [r for r in runs if r.variant == "crpo"],
+                                      "trpo": [r for r in runs if r.variant == "trpo"]})
+    _, zone, angle = figure.axes[:3]
+    assert zone.get_yscale() == "symlog" and "log above the limit" in zone.get_title()
+    assert angle.get_yscale() == "linear"  # angle 1.0 against a limit of 10

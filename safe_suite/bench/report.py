@@ -68,6 +68,8 @@ WINDOW = 10
 SUMMARY_JSON = "summary.json"
 SUMMARY_CSV = "summary.csv"
 FIGURE_DPI = 150
+SYMLOG_FACTOR = 8.0
+"""A cost panel whose curves reach this many times the limit is drawn log-scaled above the limit."""
 VECTOR_FORMAT = "pdf"
 SEED_FOLDER = re.compile(r"seed_(\d+)")
 RUN_FILES = (CONFIG, MANIFEST, CHECKPOINT, METRICS, ERROR)
@@ -607,17 +609,28 @@ def draw_figure(title: str, curves: dict[str, list[RunData]], sweep: bool = Fals
     panels = ["return", *first.cost_names]
     styles = curve_styles(curves, sweep)
     figure, axes = plt.subplots(1, len(panels), figsize=(4.0 * len(panels), 3.2), squeeze=False)
+    highest = np.zeros(len(panels))
     for label, members in curves.items():
         steps, mean, lower, upper = curve_bands(members)
+        highest = np.maximum(highest, upper.max(axis=0))
         color, line_style = styles[label]
         for p, axis in enumerate(axes[0]):
             axis.plot(steps, mean[:, p], color=color, ls=line_style, lw=1.5, label=f"{label} ({len(members)} seeds)")
             axis.fill_between(steps, lower[:, p], upper[:, p], color=color, alpha=0.2, lw=0)
     thousands = matplotlib.ticker.FuncFormatter(lambda x, _: f"{x / 1e3:g}k" if x else "0")
     for p, axis in enumerate(axes[0]):
+        panel_title = panels[p] if p == 0 else f"cost: {panels[p]}"
         if p > 0:
-            axis.axhline(first.cost_limits[p - 1], color="black", ls="--", lw=1, label="limit")
-        axis.set_title(panels[p] if p == 0 else f"cost: {panels[p]}")
+            limit = first.cost_limits[p - 1]
+            axis.axhline(limit, color="black", ls="--", lw=1, label="limit")
+            if limit > 0 and highest[p] > SYMLOG_FACTOR * limit:
+                # An unconstrained curve far above the limit would flatten the others onto it: linear
+                # up to the limit, logarithmic above, so both stay readable.
+                axis.set_yscale("symlog", linthresh=limit, linscale=1.5)
+                axis.set_ylim(bottom=0.0)
+                axis.yaxis.set_major_formatter(matplotlib.ticker.FuncFormatter(lambda y, _: f"{y:g}"))
+                panel_title += " (log above the limit)"
+        axis.set_title(panel_title)
         axis.set_xlabel("env steps")
         axis.xaxis.set_major_formatter(thousands)
         axis.grid(alpha=0.3)
