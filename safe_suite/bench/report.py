@@ -608,7 +608,14 @@ def draw_figure(title: str, curves: dict[str, list[RunData]], sweep: bool = Fals
     first = next(iter(curves.values()))[0]
     panels = ["return", *first.cost_names]
     styles = curve_styles(curves, sweep)
-    figure, axes = plt.subplots(1, len(panels), figsize=(4.0 * len(panels), 3.2), squeeze=False)
+    # One legend below the panels, in as many columns as fit the width (about 14 characters of
+    # legend text per inch); the figure grows by a line per legend row.
+    width = 4.0 * len(panels)
+    legend_texts = [f"{label} ({len(members)} seeds)" for label, members in curves.items()] + ["limit"]
+    columns = max(1, min(len(legend_texts), 5, int(14 * width // (max(map(len, legend_texts)) + 6))))
+    rows = math.ceil(len(legend_texts) / columns)
+    height = 2.98 + 0.22 * rows  # 3.2 in with one legend row
+    figure, axes = plt.subplots(1, len(panels), figsize=(width, height), squeeze=False)
     highest = np.zeros(len(panels))
     for label, members in curves.items():
         steps, mean, lower, upper = curve_bands(members)
@@ -636,10 +643,9 @@ def draw_figure(title: str, curves: dict[str, list[RunData]], sweep: bool = Fals
         axis.grid(alpha=0.3)
     # One legend for every panel, below them: the curves, then the limit line.
     handles, labels = axes[0][-1].get_legend_handles_labels()
-    figure.legend(handles, labels, loc="lower center", ncol=min(len(labels), 5), fontsize=8, frameon=False)
+    figure.legend(handles, labels, loc="lower center", ncol=columns, fontsize=8, frameon=False)
     figure.suptitle(title, fontsize=10)
-    rows = math.ceil(len(labels) / 5)
-    figure.tight_layout(rect=(0, 0.07 * rows + 0.02, 1, 1))
+    figure.tight_layout(rect=(0, (0.22 * rows + 0.08) / height, 1, 1))
     return figure
 
 
