@@ -36,7 +36,7 @@ import torch
 
 from algos.networks import Policy
 from algos.pdo import lagrangian_target, lambda_columns
-from algos.trpo import PolicyBatch, StepTarget
+from algos.trpo import FlatAdam, PolicyBatch, StepTarget, flat_adam_from, write_adam_state
 
 PPO_CLIP = 0.2  # OmniSafe PPOLag.yaml, algo_cfgs.clip
 PPO_EPOCHS = 40  # algo_cfgs.update_iters
@@ -58,6 +58,59 @@ def clipped_surrogate(log_prob: torch.Tensor, old_log_prob: torch.Tensor, advant
     """L^CLIP: mean of min(rho A, clip(rho, 1 - clip, 1 + clip) A) with rho = exp(log_prob - old_log_prob)."""
     ratio = torch.exp(log_prob - old_log_prob)
     return torch.min(ratio * advantages, torch.clamp(ratio, 1.0 - clip, 1.0 + clip) * advantages).mean()
+
+
+class FlatParameters:
+    """A module's parameters and gradients as views of two flat tensors, for the length of a ``with``.
+
+    Why: ``ppo_step`` takes an Adam step per minibatch (up to 40 passes over the batch); torch's
+    default Adam, ``zero_grad`` and ``clip_grad_norm_`` each loop over the parameter tensors with
+    several small ops, which cost more than the minibatch's forward pass at these sizes. With the
+    parameters viewing :attr:`parameters` and their ``.grad`` viewing :attr:`gradient` (autograd
+    accumulates into an existing ``.grad`` in place), one :class:`algos.trpo.FlatAdam` step and one
+    ``zero_`` do the same arithmetic on one tensor each. On exit the values are copied back into
+    the parameters' own storage and their ``.grad`` is cleared, so nothing outside sees the views.
+    Also the ``regression`` of :func:`algos.trpo.flat_adam_from` (``flatten`` / ``unflatten``).
+    """
+
+    def __init__(self, parameters: Sequence[torch.nn.Parameter]):
+        self.module_parameters = list(parameters)
+        self.shapes = [p.shape for p in self.module_parameters]
+        self.sizes = [p.numel() for p in self.module_parameters]
+        self.parameters = torch.cat([p.detach().reshape(-1) for p in self.module_parameters])
+        self.gradient = torch.zeros_like(self.parameters)
+        self._storage: list[torch.Tensor] = []
+
+    def views(self, flat: torch.Tensor) -> list[torch.Tensor]:
+        """``flat`` cut into views shaped like the parameters, in order."""
+        return [chunk.view(shape) for chunk, shape in zip(torch.split(flat, self.sizes), self.shapes)]
+
+    def flatten(self, tensors: Sequence[torch.Tensor]) -> torch.Tensor:
+        return torch.cat([t.reshape(-1) for t in tensors])
+
+    def unflatten(self, flat: torch.Tensor) -> list[torch.Tensor]:
+        return [view.clone() for view in self.views(flat)]
+
+    def __enter__(self) -> "FlatParameters":
+        self._storage = [p.data for p in self.module_parameters]
+        for parameter, value, gradient in zip(self.module_parameters, self.views(self.parameters), self.views(self.gradient)):
+            parameter.data = value
+            parameter.grad = gradient
+        return self
+
+    def __exit__(self, *exc_info) -> None:
+        for parameter, storage in zip(self.module_parameters, self._storage):
+            storage.copy_(parameter.data)
+            parameter.data = storage
+            parameter.grad = None
+        self._storage = []
+
+    def clip_gradient_norm(self, max_norm: float) -> None:
+        """``torch.nn.utils.clip_grad_norm_`` on the parameters' gradients, op for op: the norm of the
+        per-tensor 2-norms, then every gradient times min(1, max_norm / (norm + 1e-6))."""
+        norms = torch._foreach_norm(self.views(self.gradient), 2.0)
+        total = torch.linalg.vector_norm(torch.stack(norms), 2.0)
+        self.gradient.mul_(torch.clamp(max_norm / (total + 1e-6), max=1.0))
 
 
 class PPOInfo(NamedTuple):
@@ -97,26 +150,31 @@ def ppo_step(policy: Policy, batch: PolicyBatch, target: StepTarget, optimizer: 
         old_params = policy.distribution_params(obs)
         old_log_prob = policy.log_prob_of(old_params, actions)  # pi_old = pi_{w_t}
     surrogate_before = float(advantages.mean())  # rho = 1 at the old policy
-    params = [p for p in policy.parameters()]
+    params = list(policy.parameters())
     num_samples = obs.shape[0]
     epochs_run, kl, stopped_early = 0, 0.0, False
-    for _ in range(epochs):
-        order = torch.randperm(num_samples, generator=generator)
-        for start in range(0, num_samples, minibatch):
-            index = order[start:start + minibatch]
-            log_prob = policy.log_prob(obs[index], actions[index])
-            loss = -clipped_surrogate(log_prob, old_log_prob[index], advantages[index], clip)
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            if max_grad_norm is not None:
-                torch.nn.utils.clip_grad_norm_(params, max_grad_norm)
-            optimizer.step()
-        epochs_run += 1
-        with torch.no_grad():
-            kl = float(policy.kl(obs, old_params))
-        if target_kl is not None and kl > target_kl:  # OmniSafe: checked once per pass, on the whole batch
-            stopped_early = True
-            break
+    with FlatParameters(params) as flat:
+        # optimizer.zero_grad / backward / clip_grad_norm_ / optimizer.step, on the flat tensors.
+        adam: FlatAdam = flat_adam_from(optimizer, params, flat, "ppo_step")
+        for _ in range(epochs):
+            order = torch.randperm(num_samples, generator=generator)
+            for start in range(0, num_samples, minibatch):
+                index = order[start:start + minibatch]
+                log_prob = policy.log_prob(obs[index], actions[index])
+                loss = -clipped_surrogate(log_prob, old_log_prob[index], advantages[index], clip)
+                flat.gradient.zero_()
+                loss.backward()
+                if max_grad_norm is not None:
+                    flat.clip_gradient_norm(max_grad_norm)
+                with torch.no_grad():
+                    adam.step()
+            epochs_run += 1
+            with torch.no_grad():
+                kl = float(policy.kl(obs, old_params))
+            if target_kl is not None and kl > target_kl:  # OmniSafe: checked once per pass, on the whole batch
+                stopped_early = True
+                break
+        write_adam_state(optimizer, params, flat, adam)
     with torch.no_grad():
         log_prob = policy.log_prob(obs, actions)
         surrogate_after = float(clipped_surrogate(log_prob, old_log_prob, advantages, clip))

@@ -242,18 +242,19 @@ class FlatAdam:
         self.parameters.addcdiv_(self.exp_avg, self._denom, value=-self.lr / bias_correction1)
 
 
-def _adam_settings(optimizer: torch.optim.Optimizer, parameters: list[torch.nn.Parameter]) -> dict:
+def _adam_settings(optimizer: torch.optim.Optimizer, parameters: list[torch.nn.Parameter],
+                   caller: str = "fit_critics") -> dict:
     """lr, betas and eps of a plain Adam over exactly ``parameters``; ValueError for anything else."""
     groups = optimizer.param_groups
     if not isinstance(optimizer, torch.optim.Adam) or len(groups) != 1 \
             or [id(p) for p in groups[0]["params"]] != [id(p) for p in parameters]:
-        raise ValueError(f"fit_critics needs torch.optim.Adam(critics.parameters(), lr=...), one group over the "
-                         f"critics' parameters in order; got {type(optimizer).__name__} with {len(groups)} group(s)")
+        raise ValueError(f"{caller} needs torch.optim.Adam(module.parameters(), lr=...), one group over the "
+                         f"module's parameters in order; got {type(optimizer).__name__} with {len(groups)} group(s)")
     group = groups[0]
     unsupported = [name for name in ("weight_decay", "amsgrad", "maximize", "differentiable") if group.get(name)]
     if unsupported:
-        raise ValueError(f"fit_critics implements plain Adam; the critic optimizer sets {', '.join(unsupported)}: "
-                         f"build it as torch.optim.Adam(critics.parameters(), lr=critic_lr)")
+        raise ValueError(f"{caller} implements plain Adam; the optimizer sets {', '.join(unsupported)}: "
+                         f"build it as torch.optim.Adam(module.parameters(), lr=...)")
     lr, (beta1, beta2) = group["lr"], group["betas"]
     return {"lr": float(lr), "betas": (float(beta1), float(beta2)), "eps": float(group["eps"])}
 
@@ -295,7 +296,7 @@ def fit_critics(critics: CriticEnsemble, optimizer: torch.optim.Optimizer,
         return loss_before  # no step: the optimizer's state stays as it is, as torch's would
 
     regression = EnsembleRegression(critics, observations, targets)
-    adam = _flat_adam_from(optimizer, parameters, regression)
+    adam = flat_adam_from(optimizer, parameters, regression)
     for _ in range(epochs):
         order = torch.randperm(num_samples, generator=generator)
         regression.shuffle(order)
@@ -303,26 +304,27 @@ def fit_critics(critics: CriticEnsemble, optimizer: torch.optim.Optimizer,
             regression.minibatch_gradient(start, min(start + minibatch, num_samples))
             adam.step()
     regression.write_parameters()
-    _write_adam_state(optimizer, parameters, regression, adam)
+    write_adam_state(optimizer, parameters, regression, adam)
     return loss_before
 
 
-def _flat_adam_from(optimizer: torch.optim.Optimizer, parameters: list[torch.nn.Parameter],
-                    regression: EnsembleRegression) -> FlatAdam:
-    """A FlatAdam on ``regression``'s flat parameters that starts from ``optimizer``'s state and settings."""
-    settings = _adam_settings(optimizer, parameters)
+def flat_adam_from(optimizer: torch.optim.Optimizer, parameters: list[torch.nn.Parameter],
+                   regression, caller: str = "fit_critics") -> FlatAdam:
+    """A FlatAdam on ``regression``'s flat ``parameters`` and ``gradient`` that starts from ``optimizer``'s
+    state and settings (``regression``: an :class:`EnsembleRegression` or ``ppo.FlatParameters``)."""
+    settings = _adam_settings(optimizer, parameters, caller)
     states = [optimizer.state[p] for p in parameters]
     steps = {float(state["step"]) if state else 0.0 for state in states}
     if len(steps) != 1:
-        raise ValueError(f"the critic optimizer's parameters are at different Adam steps {sorted(steps)}; "
-                         f"fit_critics expects one step count for all (a fresh or checkpointed Adam)")
+        raise ValueError(f"the optimizer's parameters are at different Adam steps {sorted(steps)}; "
+                         f"{caller} expects one step count for all (a fresh or checkpointed Adam)")
     moments = [regression.flatten([state[key] if state else torch.zeros_like(p) for state, p in zip(states, parameters)])
                for key in ("exp_avg", "exp_avg_sq")]
     return FlatAdam(regression.parameters, regression.gradient, *moments, steps.pop(), **settings)
 
 
-def _write_adam_state(optimizer: torch.optim.Optimizer, parameters: list[torch.nn.Parameter],
-                      regression: EnsembleRegression, adam: FlatAdam) -> None:
+def write_adam_state(optimizer: torch.optim.Optimizer, parameters: list[torch.nn.Parameter],
+                     regression, adam: FlatAdam) -> None:
     """``adam``'s moments and step back into ``optimizer``, as torch.optim.Adam keeps them (a float32 step)."""
     for p, exp_avg, exp_avg_sq in zip(parameters, regression.unflatten(adam.exp_avg), regression.unflatten(adam.exp_avg_sq)):
         state = optimizer.state[p]

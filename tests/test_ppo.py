@@ -180,3 +180,50 @@ def test_lagrange_weighting_targets_and_state_round_trip():
     resumed.load_state_dict(rule.state_dict())
     for step in SCRIPT[7:]:
         np.testing.assert_array_equal(resumed.target(np.array(step), rng).weights, rule.target(np.array(step), rng).weights)
+
+
+def _reference_ppo_passes(policy, batch, target, optimizer, generator, clip, epochs, minibatch, max_grad_norm):
+    """ppo_step's passes written with torch's own zero_grad / backward / clip_grad_norm_ / Adam.step."""
+    advantages = batch.advantages @ torch.as_tensor(target.weights, dtype=batch.advantages.dtype)
+    with torch.no_grad():
+        old_log_prob = policy.log_prob(batch.observations, batch.actions)
+    params = list(policy.parameters())
+    for _ in range(epochs):
+        order = torch.randperm(batch.observations.shape[0], generator=generator)
+        for start in range(0, batch.observations.shape[0], minibatch):
+            index = order[start:start + minibatch]
+            log_prob = policy.log_prob(batch.observations[index], batch.actions[index])
+            loss = -clipped_surrogate(log_prob, old_log_prob[index], advantages[index], clip)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            if max_grad_norm is not None:
+                torch.nn.utils.clip_grad_norm_(params, max_grad_norm)
+            optimizer.step()
+
+
+@pytest.mark.parametrize("max_grad_norm", [None, 40.0, 0.05])  # 0.05: every minibatch's gradient is clipped
+@pytest.mark.parametrize("make_policy", ["categorical", "gaussian"])
+def test_the_flat_step_equals_torchs_zero_grad_backward_clip_and_adam_bit_for_bit(make_policy, max_grad_norm):
+    torch.manual_seed(0)
+    if make_policy == "categorical":
+        policies = [CategoricalPolicy(4, 2, (16, 16)) for _ in range(2)]
+        batch = _batch(n=300)
+    else:
+        policies = [GaussianPolicy(4, 2, (16, 16), -0.5) for _ in range(2)]
+        g = torch.Generator().manual_seed(1)
+        batch = PolicyBatch(torch.randn(300, 4, generator=g), torch.randn(300, 2, generator=g),
+                            torch.randn(300, 2, generator=g))
+    policies[1].load_state_dict(policies[0].state_dict())
+    optimizers = [make_policy_optimizer(p, lr=0.01) for p in policies]
+    for round_ in range(2):  # the second round starts from the moments the first left in the optimizer
+        ppo_step(policies[0], batch, REWARD, optimizers[0], torch.Generator().manual_seed(round_), epochs=3,
+                 minibatch=64, target_kl=None, max_grad_norm=max_grad_norm)
+        _reference_ppo_passes(policies[1], batch, REWARD, optimizers[1], torch.Generator().manual_seed(round_),
+                              clip=0.2, epochs=3, minibatch=64, max_grad_norm=max_grad_norm)
+        for new, reference in zip(policies[0].parameters(), policies[1].parameters()):
+            assert torch.equal(new, reference) and new.grad is None
+        for new, reference in zip(optimizers[0].state.values(), optimizers[1].state.values()):
+            assert float(new["step"]) == float(reference["step"]) == 15 * (round_ + 1)
+            assert torch.equal(new["exp_avg"], reference["exp_avg"]) and torch.equal(new["exp_avg_sq"], reference["exp_avg_sq"])
+    # The parameters kept their own storage (the flat views are gone after the step).
+    assert all(p.data.untyped_storage().nbytes() == p.numel() * p.element_size() for p in policies[0].parameters())
