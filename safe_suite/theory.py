@@ -339,7 +339,7 @@ def run(args: argparse.Namespace) -> int:
         payload = {
             "settings": settings,
             "summary": summary,
-            "acceptance_passed": passed,
+            "bounds_hold": passed,  # check_bounds: CRPO within its bounds (the printed PASS / FAIL)
             "runs": [dict(dataclasses.asdict(r), relative_gap=r.relative_gap, violation=r.violation)
                      for r in records],
             "seconds": time.perf_counter() - started,
