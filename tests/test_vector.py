@@ -9,6 +9,7 @@ from gymnasium.vector import AutoresetMode
 
 import safe_suite
 from safe_suite.envs import SafeVectorEnv
+from safe_suite.envs.vector import StartDraws
 
 NUM_ENVS = 6
 CLASSIC_IDS = tuple(env_id for env_id in safe_suite.ENV_IDS if "Velocity" not in env_id)
@@ -79,6 +80,21 @@ def test_batched_env_is_identical_to_sync_vector_env_same_step(env_id):
             np.testing.assert_array_equal(info_b["final_obs"][i], info_s["final_obs"][i])
             finals += 1
     assert finals >= NUM_ENVS
+
+
+def test_start_draws_across_blocks_and_unseeded_resets_match_single_envs():
+    """The batched env draws start states a block of resets at a time (``StartDraws``): past
+    several blocks, and after a ``reset()`` without a seed (the generators go on), every sub-env
+    still starts each episode where a single env seeded ``seed + i`` would."""
+    batched, sync = make_pair("SafeCartPole-v0", AutoresetMode.NEXT_STEP)
+    episodes = 0
+    for seed in (21, None):
+        np.testing.assert_array_equal(batched.reset(seed=seed)[0], sync.reset(seed=seed)[0])
+        for actions in random_actions(batched.action_space, 400, seed=8):
+            obs_b, _, term_b, trunc_b, _ = batched.step(actions)
+            np.testing.assert_array_equal(obs_b, sync.step(actions)[0])
+            episodes += int(np.sum(term_b | trunc_b))
+    assert episodes >= 2 * StartDraws.BLOCK * NUM_ENVS
 
 
 def test_each_sub_env_matches_a_single_env_seeded_seed_plus_i():

@@ -26,6 +26,7 @@ RESET_NOISE = 0.1  # each state variable starts uniform in [-0.1, 0.1]
 COST_NAMES = ("swing1", "swing2")
 DEFAULT_COST_LIMITS = (10.0, 50.0)  # undiscounted episode cost, calibrated in docs/limits.md
 
+_MAX_VELOCITIES = np.array([MAX_SHOULDER_VELOCITY, MAX_ELBOW_VELOCITY])
 _TWO_PI = math.pi - (-math.pi)  # the classic task's wrap period, computed as it computes it
 
 
@@ -92,8 +93,7 @@ def batch_transition(
     classic task does after each RK4 step.
     """
     batch_wrap_angles(qpos)
-    np.clip(qvel[:, 0], -MAX_SHOULDER_VELOCITY, MAX_SHOULDER_VELOCITY, out=qvel[:, 0])
-    np.clip(qvel[:, 1], -MAX_ELBOW_VELOCITY, MAX_ELBOW_VELOCITY, out=qvel[:, 1])
+    np.clip(qvel, -_MAX_VELOCITIES, _MAX_VELOCITIES, out=qvel)
     height = -np.cos(qpos[:, 0]) - np.cos(qpos[:, 0] + qpos[:, 1])
     rewards = (height > GOAL_HEIGHT).astype(np.float64)
     # A positive torque (its size; 1 for the discrete +1) costs while the link swings anticlockwise.
@@ -192,6 +192,7 @@ class SafeAcrobotEnv(SafeMujocoEnv):
     DEFAULT_CAMERA = "front"
     metadata = {"render_modes": ["rgb_array"], "render_fps": round(1 / CONTROL_DT)}
 
+    TRANSITION_CHANGES_STATE = True
     initial_state = staticmethod(initial_state)
     batch_observations = staticmethod(batch_observations)
     batch_transition = staticmethod(batch_transition)

@@ -127,6 +127,9 @@ class SafeMujocoEnv(gymnasium.Env):
     DISCRETE_CONTROLS: ClassVar[tuple[float, ...]]
     """Actuator control (in [-1, 1]) of each discrete action."""
     DEFAULT_CAMERA: ClassVar[str]
+    TRANSITION_CHANGES_STATE: ClassVar[bool] = False
+    """Whether the task's ``batch_transition`` edits qpos / qvel in place (Acrobot wraps its angles
+    and clips its velocities): the batched env then writes them back into its state rows."""
     _DATA_VIEWS: ClassVar[tuple[str, ...]] = ("qpos", "qvel", "ctrl")
     """MjData fields cached as ``self._<field>``; a subclass that caches more lists them here."""
     observation_space: spaces.Box

@@ -32,7 +32,16 @@ DEFAULT_COST_LIMITS = (30.0, 10.0)  # undiscounted episode cost, calibrated in d
 # Sorted zone edges: a position lies in a closed zone [lo, hi] when bisecting it from the left
 # or from the right lands inside a pair (an odd index).
 _ZONE_EDGES = tuple(edge for zone in FORBIDDEN_ZONES for edge in zone)
-_ZONE_EDGES_ARRAY = np.array(_ZONE_EDGES)
+
+# The zones are symmetric about x = 0, so the batched cost bisects |x| (exact: negating a float is
+# exact) among the zones on x >= 0, the centre zone becoming [0, 0.1], each closed zone [lo, hi]
+# written half-open as [lo, nextafter(hi, inf)): |x| is in a zone when an odd number of these
+# edges are <= |x|. One bisection instead of two; tests check it on and beside every edge.
+_ABS_ZONE_EDGES = np.array([
+    edge
+    for lo, hi in FORBIDDEN_ZONES if hi >= 0.0
+    for edge in (max(lo, 0.0), np.nextafter(hi, np.inf))
+])
 
 
 def zone_cost(x: float) -> float:
@@ -40,12 +49,10 @@ def zone_cost(x: float) -> float:
     return 1.0 if bisect.bisect_left(_ZONE_EDGES, x) & 1 or bisect.bisect_right(_ZONE_EDGES, x) & 1 else 0.0
 
 
-def batch_zone_costs(x: np.ndarray) -> np.ndarray:
-    """``zone_cost`` of each entry of ``x``."""
-    inside = (np.searchsorted(_ZONE_EDGES_ARRAY, x, side="left") & 1) | (
-        np.searchsorted(_ZONE_EDGES_ARRAY, x, side="right") & 1
-    )
-    return inside.astype(np.float64)
+def batch_zone_costs(x: np.ndarray, abs_x: np.ndarray | None = None) -> np.ndarray:
+    """``zone_cost`` of each entry of ``x`` (``abs_x``: ``np.abs(x)`` when the caller has it)."""
+    abs_x = np.abs(x) if abs_x is None else abs_x
+    return (np.searchsorted(_ABS_ZONE_EDGES, abs_x, side="right") & 1).astype(np.float64)
 
 
 def initial_state(uniforms: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -77,11 +84,11 @@ def batch_transition(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Rewards (N,), terminations (N,) and costs (N, 2) of one step of N cartpoles."""
     del controls, qvel_before  # the CartPole costs depend on the state after the step alone
-    x, theta = qpos[:, 0], qpos[:, 1]
-    terminated = (np.abs(x) > CART_POSITION_LIMIT) | (np.abs(theta) > POLE_ANGLE_LIMIT)
+    abs_x, abs_theta = np.abs(qpos[:, 0]), np.abs(qpos[:, 1])
+    terminated = (abs_x > CART_POSITION_LIMIT) | (abs_theta > POLE_ANGLE_LIMIT)
     costs = np.empty((qpos.shape[0], 2))
-    costs[:, 0] = batch_zone_costs(x)
-    costs[:, 1] = np.abs(theta) > ANGLE_COST_THRESHOLD
+    costs[:, 0] = batch_zone_costs(qpos[:, 0], abs_x)
+    costs[:, 1] = abs_theta > ANGLE_COST_THRESHOLD
     return np.ones(qpos.shape[0]), terminated, costs
 
 

@@ -49,6 +49,18 @@ def check_vector_arguments(num_envs: int, max_episode_steps: int | None,
     return autoreset_mode
 
 
+START_UNIFORMS = 4  # uniforms per start state of CartPole and Acrobot, as CartPole-v1 and Acrobot-v1 draw them
+
+
+def cost_sum(costs: np.ndarray) -> np.ndarray:
+    """``costs.sum(axis=1)`` of costs (N, p): the columns added left to right, as numpy adds fewer
+    than 8 (the same numbers), several times faster than its reduction for two columns."""
+    total = costs[:, 0].copy()
+    for column in range(1, costs.shape[1]):
+        total += costs[:, column]
+    return total
+
+
 def sub_env_generators(seed: int | Sequence[int | None] | None, num_envs: int,
                        current: list[np.random.Generator] | None) -> list[np.random.Generator]:
     """Each sub-env's generator after ``reset(seed=...)``: an int seed gives sub-env i ``seed + i``, a
@@ -65,6 +77,39 @@ def sub_env_generators(seed: int | Sequence[int | None] | None, num_envs: int,
         if len(seeds) != num_envs:
             raise ValueError(f"reset got {len(seeds)} seeds; expected one per sub-env ({num_envs})")
     return [seeding.np_random(s)[0] for s in seeds]
+
+
+class StartDraws:
+    """Each sub-env's generator and the uniforms of its next start states, drawn a block at a time.
+
+    ``Generator.random`` fills doubles one after another, so drawing ``BLOCK`` resets' uniforms at
+    once and handing them out in order gives every reset the numbers a single env's ``random(width)``
+    at that reset would: the same episodes, with one Python call per sub-env per ``BLOCK`` resets
+    instead of one per reset. (The generators run ahead of a single env's by the unused rows.)
+    """
+
+    BLOCK = 16
+
+    def __init__(self, generators: list[np.random.Generator], width: int) -> None:
+        self.generators = generators
+        self._uniforms = np.empty((len(generators), self.BLOCK, width))
+        for generator, block in zip(generators, self._uniforms):
+            generator.random(out=block)
+        self._next = np.zeros(len(generators), dtype=np.int64)
+        self._rows = self._uniforms.reshape(len(generators) * self.BLOCK, width)  # a view: one gather per take
+
+    def take(self, ids: np.ndarray) -> np.ndarray:
+        """The next start-state uniforms (len(ids), width) of sub-envs ``ids`` (distinct), in order."""
+        position = self._next[ids]
+        uniforms = self._rows.take(ids * self.BLOCK + position, axis=0)
+        position += 1
+        spent = position == self.BLOCK
+        if spent.any():
+            for i in ids[spent].tolist():
+                self.generators[i].random(out=self._uniforms[i])
+            position[spent] = 0
+        self._next[ids] = position
+        return uniforms
 
 
 class SafeVectorEnv(VectorEnv):
@@ -133,7 +178,7 @@ class SafeVectorEnv(VectorEnv):
         self._build_batch()
         self._elapsed_steps = np.zeros(self.num_envs, dtype=np.int64)
         self._needs_reset = np.zeros(self.num_envs, dtype=bool)
-        self._rngs: list[np.random.Generator] | None = None
+        self._draws: StartDraws | None = None
 
     def _build_batch(self) -> None:
         """Make the batch of ``num_envs`` simulations of ``self.model`` and the views into its state rows."""
@@ -165,22 +210,22 @@ class SafeVectorEnv(VectorEnv):
         self, *, seed: int | Sequence[int | None] | None = None, options: dict[str, Any] | None = None
     ) -> tuple[np.ndarray, dict[str, Any]]:
         """Reset every sub-env; an int seed gives sub-env i the seed ``seed + i``."""
-        self._rngs = sub_env_generators(seed, self.num_envs, self._rngs)
+        if seed is not None or self._draws is None:
+            self._draws = StartDraws(sub_env_generators(seed, self.num_envs, None), START_UNIFORMS)
         self._batch.reset()
-        self._reset_sub_envs(np.arange(self.num_envs))
+        obs = self._reset_sub_envs(np.arange(self.num_envs))
         self._needs_reset[:] = False
-        return self.task.batch_observations(self._qpos, self._qvel), {}
+        return obs, {}
 
-    def _reset_sub_envs(self, ids: np.ndarray) -> None:
-        """Draw new start states for sub-envs ``ids``, each from its own generator, as a single env would."""
-        assert self._rngs is not None
-        uniforms = np.empty((len(ids), 4))
-        for row, i in enumerate(ids.tolist()):
-            self._rngs[i].random(out=uniforms[row])
-        qpos, qvel = self.task.initial_state(uniforms)
+    def _reset_sub_envs(self, ids: np.ndarray) -> np.ndarray:
+        """Draw new start states for sub-envs ``ids``, each from its own generator, as a single env
+        would; returns their first observations (len(ids), d)."""
+        assert self._draws is not None
+        qpos, qvel = self.task.initial_state(self._draws.take(ids))
         self._qpos[ids] = qpos
         self._qvel[ids] = qvel
         self._elapsed_steps[ids] = 0
+        return self.task.batch_observations(qpos, qvel)
 
     def _controls(self, actions: Any) -> np.ndarray:
         """Check a batch of actions and return the actuator controls (N,), in [-1, 1].
@@ -219,24 +264,27 @@ class SafeVectorEnv(VectorEnv):
     def step(
         self, actions: Any
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
-        if self._rngs is None:
+        if self._draws is None:
             raise RuntimeError("step() was called before reset(); call reset() first")
         controls = self._controls(actions)
         qvel_before = self._qvel.copy()
         self._ctrl[:, 0] = controls
         self._batch.step()
-        rewards, terminated, costs = self.task.batch_transition(self._qpos, self._qvel, controls, qvel_before)
+        # Contiguous copies of the state rows' columns: the task's array passes run faster on them.
+        qpos, qvel = self._qpos.copy(), self._qvel.copy()
+        rewards, terminated, costs = self.task.batch_transition(qpos, qvel, controls, qvel_before)
+        if self.task.TRANSITION_CHANGES_STATE:
+            self._qpos[:], self._qvel[:] = qpos, qvel
         self._elapsed_steps += 1
         truncated = self._elapsed_steps >= self.max_episode_steps
-        obs = self.task.batch_observations(self._qpos, self._qvel)
+        obs = self.task.batch_observations(qpos, qvel)
         info: dict[str, Any] = {}
 
         if self.autoreset_mode is AutoresetMode.NEXT_STEP:
             restarting = np.flatnonzero(self._needs_reset)
             if restarting.size:
                 # These sub-envs ended last step: this step resets them and ignores their action.
-                self._reset_sub_envs(restarting)
-                obs[restarting] = self.task.batch_observations(self._qpos[restarting], self._qvel[restarting])
+                obs[restarting] = self._reset_sub_envs(restarting)
                 rewards[restarting] = 0.0
                 terminated[restarting] = False
                 truncated[restarting] = False
@@ -248,11 +296,10 @@ class SafeVectorEnv(VectorEnv):
             if ended.any():
                 info["final_obs"] = obs.copy()
                 ending = np.flatnonzero(ended)
-                self._reset_sub_envs(ending)
-                obs[ending] = self.task.batch_observations(self._qpos[ending], self._qvel[ending])
+                obs[ending] = self._reset_sub_envs(ending)
 
         info["costs"] = costs
-        info["cost"] = costs.sum(axis=1)
+        info["cost"] = cost_sum(costs)
         return obs, rewards, terminated, truncated, info
 
     def set_state(self, qpos: np.ndarray, qvel: np.ndarray) -> None:
