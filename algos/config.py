@@ -177,6 +177,9 @@ class TrainConfig:
     """CRPO step: 'plain' (Algorithm 1) or 'projected' (this suite's variant: a cost step may not lower the reward or
     raise another cost above d - eta, and a reward step may not raise a cost above d - eta, to first order;
     docs/crpo_projected.md)."""
+    projection_min_kept: float = 0.0
+    """CRPO rectification='projected': a step whose projected direction keeps less than this share of the
+    natural direction's Fisher length drops its protections and takes the plain step; 0 = always projected."""
 
     # --- PDO ---------------------------------------------------------------------------------------------
     dual_lr: Optional[float] = None
@@ -271,6 +274,8 @@ class TrainConfig:
                self.crpo_rule)
         _check(self.crpo_estimate in CRPO_ESTIMATES, "crpo_estimate",
                f"one of {', '.join(CRPO_ESTIMATES)}", self.crpo_estimate)
+        _check(0.0 <= self.projection_min_kept <= 1.0, "projection_min_kept", "a number in [0, 1]",
+               self.projection_min_kept)
         _check(self.rectification in RECTIFICATIONS, "rectification",
                f"one of {', '.join(RECTIFICATIONS)}", self.rectification)
         _check(self.dual_optimizer in DUAL_OPTIMIZERS, "dual_optimizer",

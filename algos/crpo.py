@@ -34,12 +34,13 @@ class CRPOWeighting:
     """Reward step when every constraint holds within eta, else a step lowering one violated cost."""
 
     def __init__(self, cost_names: Sequence[str], cost_limits: np.ndarray, eta: float, rule: str,
-                 rectification: str):
+                 rectification: str, min_kept: float = 0.0):
         self.cost_names = tuple(cost_names)
         self.cost_limits = np.asarray(cost_limits, dtype=np.float64)
         self.eta = eta
         self.rule = rule
         self.rectification = rectification
+        self.min_kept = min_kept
         self.n0_size = 0  # |N_0|, the iterations that took a reward step
         self.last_label = ""
 
@@ -56,11 +57,12 @@ class CRPOWeighting:
             self.n0_size += 1  # line 6: w_t joins N_0
             keep = rng.random() < 1.0 / self.n0_size  # reservoir sampling of w_out (line 13)
             weights[0] = 1.0  # line 7: maximise J_0
-            target = StepTarget(weights, label="reward", preserve_costs=over, keep_as_output=keep)
+            target = StepTarget(weights, label="reward", preserve_costs=over, keep_as_output=keep,
+                                min_kept=self.min_kept)
         else:
             weights[1 + violated] = -1.0  # line 10: minimise J_{i_t}
             target = StepTarget(weights, label=self.cost_names[violated], preserve_reward=projected,
-                                preserve_costs=over)
+                                preserve_costs=over, min_kept=self.min_kept)
         self.last_label = target.label
         return target
 

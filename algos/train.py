@@ -265,7 +265,8 @@ def build_state(config: TrainConfig, venv) -> TrainingState:
     limits = np.asarray(config.cost_limits, dtype=np.float64)
     if config.algo == "crpo":
         weighting: WeightingRule = CRPOWeighting(venv.cost_names, limits, config.eta,
-                                                 config.crpo_rule, config.rectification)
+                                                 config.crpo_rule, config.rectification,
+                                                 config.projection_min_kept)
     elif config.algo == "pdo" and config.dual_optimizer == "sgd":
         weighting = PDOWeighting(venv.cost_names, limits, float(config.dual_lr))
     elif config.algo == "trpo-pid":

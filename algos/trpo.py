@@ -37,6 +37,9 @@ class StepTarget(NamedTuple):
     preserve_costs: tuple[int, ...] = ()
     """Costs (0-based, in cost_names order) the step must not raise to first order, by the same
     projection (CRPO rectification='projected': the costs within eta of their limits or above)."""
+    min_kept: float = 0.0
+    """When the projected direction d keeps less than this share of x's Fisher length,
+    sqrt(d.Fd / x.Fx), the step takes x unprojected (CRPO projection_min_kept)."""
     keep_as_output: bool = False
     """The policy before this step becomes the algorithm's output policy (CRPO's w_out)."""
 
@@ -179,7 +182,13 @@ def trpo_step(policy: Policy, batch: PolicyBatch, target: StepTarget, max_kl: fl
         signals = ([(0, 1.0)] if target.preserve_reward else []) + [(1 + i, -1.0) for i in target.preserve_costs]
         protected_gradients = [flat_grad(surrogate_of(log_prob, sign * batch.advantages[:, k]), params,
                                          retain_graph=True) for k, sign in signals]
-        direction, projected = project_onto_cone(direction, protected_gradients, fvp, cg_iterations)
+        kept_direction, projected = project_onto_cone(direction, protected_gradients, fvp, cg_iterations)
+        if projected and target.min_kept > 0.0:
+            kept = math.sqrt(max(float(kept_direction @ fvp(kept_direction)), 0.0)
+                             / max(float(direction @ fvp(direction)), 1e-300))
+            projected = kept >= target.min_kept
+        if projected:
+            direction = kept_direction
 
     surrogate_before = float(surrogate.detach())
     x_fx = float(direction @ fvp(direction))

@@ -269,3 +269,24 @@ def test_projection_leaves_a_step_that_harms_nothing_unchanged():
     protected, info = _trpo_step_taken(copy.deepcopy(policy), batch, StepTarget(reward, preserve_costs=(0,)))
     assert info.projected and abs(g_c1 @ protected) < 1e-3 * abs(g_c1 @ plain)
     assert g_r @ protected > 0  # still a reward step
+
+
+def test_projection_min_kept_takes_the_plain_step_when_the_projection_keeps_too_little():
+    """``min_kept``: the projected cost step keeps sqrt(d.Fd / x.Fx) of the natural direction's Fisher
+    length (computed here from the explicit Fisher matrix); asking for more than that gives the plain
+    step, bit for bit, and asking for less keeps the projection."""
+    policy, batch, fisher, (g_r, g_c1, _) = _projection_problem()
+    x = np.linalg.solve(fisher, -g_c1)
+    x_r = np.linalg.solve(fisher, g_r)
+    d = x - (g_r @ x) / (g_r @ x_r) * x_r
+    kept = math.sqrt((d @ fisher @ d) / (x @ fisher @ x))
+    assert 0.05 < kept < 0.95
+    cost_step = np.array([0.0, -1.0, 0.0])
+    plain, _ = _trpo_step_taken(copy.deepcopy(policy), batch, StepTarget(cost_step))
+    above, info = _trpo_step_taken(copy.deepcopy(policy), batch,
+                                   StepTarget(cost_step, preserve_reward=True, min_kept=kept + 0.02))
+    assert not info.projected and np.array_equal(above, plain)
+    below, info = _trpo_step_taken(copy.deepcopy(policy), batch,
+                                   StepTarget(cost_step, preserve_reward=True, min_kept=kept - 0.02))
+    assert info.projected
+    np.testing.assert_allclose(below, _full_step(d, fisher), rtol=0, atol=2e-3 * np.abs(below).max())
