@@ -177,6 +177,7 @@ def trpo_step(policy: Policy, batch: PolicyBatch, target: StepTarget, max_kl: fl
     direction = conjugate_gradient(fvp, gradient, cg_iterations)  # x = F^-1 g
 
     projected = False
+    x_fx: Optional[float] = None  # x^T F x of the step's direction, when the projection check computed it
     if protected:
         # The gradients of the signals this step must not worsen: +A_0 for the reward, -A_i for cost i.
         signals = ([(0, 1.0)] if target.preserve_reward else []) + [(1 + i, -1.0) for i in target.preserve_costs]
@@ -184,14 +185,15 @@ def trpo_step(policy: Policy, batch: PolicyBatch, target: StepTarget, max_kl: fl
                                          retain_graph=True) for k, sign in signals]
         kept_direction, projected = project_onto_cone(direction, protected_gradients, fvp, cg_iterations)
         if projected and target.min_kept > 0.0:
-            kept = math.sqrt(max(float(kept_direction @ fvp(kept_direction)), 0.0)
-                             / max(float(direction @ fvp(direction)), 1e-300))
-            projected = kept >= target.min_kept
+            d_fd, plain_fx = float(kept_direction @ fvp(kept_direction)), float(direction @ fvp(direction))
+            projected = math.sqrt(max(d_fd, 0.0) / max(plain_fx, 1e-300)) >= target.min_kept
+            x_fx = d_fd if projected else plain_fx
         if projected:
             direction = kept_direction
 
     surrogate_before = float(surrogate.detach())
-    x_fx = float(direction @ fvp(direction))
+    if x_fx is None:
+        x_fx = float(direction @ fvp(direction))
     if not (math.isfinite(x_fx) and x_fx > 0):
         return StepInfo(surrogate_before, 0.0, 0.0, 0.0, projected)
     full_step = math.sqrt(2.0 * max_kl / x_fx) * direction  # step size sqrt(2 delta / x^T F x)
