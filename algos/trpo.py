@@ -322,7 +322,7 @@ def fit_critics(critics: CriticEnsemble, optimizer: torch.optim.Optimizer,
 def flat_adam_from(optimizer: torch.optim.Optimizer, parameters: list[torch.nn.Parameter],
                    regression, caller: str = "fit_critics") -> FlatAdam:
     """A FlatAdam on ``regression``'s flat ``parameters`` and ``gradient`` that starts from ``optimizer``'s
-    state and settings (``regression``: an :class:`EnsembleRegression` or ``ppo.FlatParameters``)."""
+    state and settings (``regression``: an :class:`EnsembleRegression` or ``ppo.SurrogateGradient``)."""
     settings = _adam_settings(optimizer, parameters, caller)
     states = [optimizer.state[p] for p in parameters]
     steps = {float(state["step"]) if state else 0.0 for state in states}
