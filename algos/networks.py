@@ -196,7 +196,38 @@ class _Minibatch(NamedTuple):
     tanh: list[torch.Tensor]  # tanh(z) part of ``hidden``, (K, out, B)
 
 
-class EnsembleRegression:
+class StackedLayout:
+    """A module's parameters as the flat tensor :attr:`parameters` in a layout of a hand-written fit's
+    own (:class:`EnsembleRegression`, ``algos.ppo.SurrogateGradient``), which defines
+    :meth:`module_views`; the conversions to and from the module's own tensors are the same for both.
+    """
+
+    module: nn.Module
+    parameters: torch.Tensor
+
+    def module_views(self, flat: torch.Tensor) -> list[torch.Tensor]:
+        """Views of ``flat`` shaped like ``module.parameters()``, in that order."""
+        raise NotImplementedError
+
+    def flatten(self, tensors: Sequence[torch.Tensor]) -> torch.Tensor:
+        """Tensors shaped like ``module.parameters()`` (in that order) as one flat tensor in the layout."""
+        flat = torch.empty_like(self.parameters)
+        for view, tensor in zip(self.module_views(flat), tensors, strict=True):
+            view.copy_(tensor)
+        return flat
+
+    def unflatten(self, flat: torch.Tensor) -> list[torch.Tensor]:
+        """The inverse of :meth:`flatten`: contiguous copies shaped like ``module.parameters()``."""
+        return [view.clone(memory_format=torch.contiguous_format) for view in self.module_views(flat)]
+
+    def write_parameters(self) -> None:
+        """Copy :attr:`parameters` into the module."""
+        with torch.no_grad():
+            for parameter, view in zip(self.module.parameters(), self.module_views(self.parameters)):
+                parameter.copy_(view)
+
+
+class EnsembleRegression(StackedLayout):
     """The critics' regression on one batch, laid out for a hand-written fit (``trpo.fit_critics``).
 
     Why it exists: the critics are tiny, so fitting them with autograd and ``torch.optim.Adam`` is
@@ -227,7 +258,7 @@ class EnsembleRegression:
         parameters = list(critics.parameters())
         if [id(p) for p in parameters] != [id(p) for p in (*critics.weights, *critics.biases)]:
             raise ValueError("EnsembleRegression expects the parameters of a CriticEnsemble: its weights, then its biases")
-        self.critics = critics
+        self.module = critics
         self.num_critics = critics.num_critics
         self.layer_sizes = [(int(w.shape[1]), int(w.shape[2])) for w in critics.weights]  # (in, out)
         self._like = dict(dtype=parameters[0].dtype, device=parameters[0].device)
@@ -270,23 +301,6 @@ class EnsembleRegression:
             weights.append(stacked[:, :n_in])
             biases.append(stacked[:, n_in:])
         return weights + biases
-
-    def flatten(self, tensors: Sequence[torch.Tensor]) -> torch.Tensor:
-        """Tensors shaped like ``critics.parameters()`` (in that order) as one flat tensor in the stacked layout."""
-        flat = torch.empty_like(self.parameters)
-        for view, tensor in zip(self.module_views(flat), tensors, strict=True):
-            view.copy_(tensor)
-        return flat
-
-    def unflatten(self, flat: torch.Tensor) -> list[torch.Tensor]:
-        """The inverse of :meth:`flatten`: contiguous copies shaped like ``critics.parameters()``."""
-        return [view.clone(memory_format=torch.contiguous_format) for view in self.module_views(flat)]
-
-    def write_parameters(self) -> None:
-        """Copy :attr:`parameters` into the critics."""
-        with torch.no_grad():
-            for parameter, view in zip(self.critics.parameters(), self.module_views(self.parameters)):
-                parameter.copy_(view)
 
     def shuffle(self, order: torch.Tensor) -> None:
         """Put sample ``order[j]`` at position j: the minibatch ``start:stop`` is then ``order[start:stop]``."""

@@ -35,7 +35,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from algos.networks import Policy, _tanh_backward
+from algos.networks import Policy, StackedLayout, _tanh_backward
 from algos.pdo import lagrangian_target, lambda_columns
 from algos.trpo import FlatAdam, PolicyBatch, StepTarget, flat_adam_from, write_adam_state
 
@@ -87,7 +87,7 @@ class _Minibatch(NamedTuple):
     weight_vector: torch.Tensor  # the same, (B,)
 
 
-class SurrogateGradient:
+class SurrogateGradient(StackedLayout):
     """PPO's clipped surrogate on one batch, laid out for a hand-written gradient (:func:`ppo_step`).
 
     Why it exists: the policies are small, so a minibatch step through autograd is mostly per-op
@@ -133,7 +133,7 @@ class SurrogateGradient:
                  old_log_prob: torch.Tensor, advantages: torch.Tensor, clip: float):
         """Copies the policy's parameters and the batch: observations (N, obs_dim), actions (N,) or
         (N, action_dim), the old policy's log-probabilities (N,) and the advantages (N,)."""
-        self.policy = policy
+        self.module = policy
         self.discrete = bool(policy.discrete)
         network = policy.logits_net if self.discrete else policy.mean_net
         linears = [m for m in network if isinstance(m, nn.Linear)]
@@ -201,23 +201,6 @@ class SurrogateGradient:
         for matrix in stacked:
             views += [matrix[:-1].t(), matrix[-1]]
         return views
-
-    def flatten(self, tensors: Sequence[torch.Tensor]) -> torch.Tensor:
-        """Tensors shaped like ``policy.parameters()`` (in that order) as one flat tensor in the stacked layout."""
-        flat = torch.empty_like(self.parameters)
-        for view, tensor in zip(self.module_views(flat), tensors, strict=True):
-            view.copy_(tensor)
-        return flat
-
-    def unflatten(self, flat: torch.Tensor) -> list[torch.Tensor]:
-        """The inverse of :meth:`flatten`: contiguous copies shaped like ``policy.parameters()``."""
-        return [view.clone(memory_format=torch.contiguous_format) for view in self.module_views(flat)]
-
-    def write_parameters(self) -> None:
-        """Copy :attr:`parameters` into the policy."""
-        with torch.no_grad():
-            for parameter, view in zip(self.policy.parameters(), self.module_views(self.parameters)):
-                parameter.copy_(view)
 
     def shuffle(self, order: torch.Tensor) -> None:
         """Put sample ``order[j]`` at position j: the minibatch ``start:stop`` is then ``order[start:stop]``."""

@@ -46,6 +46,8 @@ def main() -> None:
     config = read_config(args.run)
     if config.algo != "cpo":
         raise SystemExit(f"{args.run}: algo is {config.algo!r}; this probe needs a cpo run")
+    if config.cpo_cost_units != "episode":  # the batch below is prepared as training does for these units
+        raise SystemExit(f"{args.run}: cpo_cost_units is {config.cpo_cost_units!r}; this probe reproduces 'episode' only")
     venv = make_vector_env(config.env_id, config.num_envs, config.cost_limits, threads=1)
     state = build_state(config, venv)
     restore_state(state, RunFolder(args.run).load_checkpoint())
