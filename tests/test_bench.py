@@ -204,7 +204,13 @@ def test_claims_on_synthetic_runs_match_hand_computed_numbers(tmp_path):
     runs("pdo", [90.0, 90.0], (15.0, 5.0), dual_lr=0.005)  # half the limits: tracking error 0.5
     runs("crpo-eta=2", [104.0, 104.0], (30.0, 10.0), eta=2.0)
     runs("pdo-dual_lr=0.05", [10.0, 20.0], (0.0, 0.0), dual_lr=0.05)
+    runs("cpo", [120.0, 100.0], (33.0, 10.0))  # zone 10% over its limit: tracking error 0.05
     text = claims_for_folder(tmp_path)
+    # CPO in PDO's place: 105 - 110 = -5, s.e. sqrt(5^2 + 10^2) = 11.2; CPO is never feasible (zone 33 > 30)
+    assert ("  CRPO vs CPO: (a) return 105.0 vs 110.0, -5.0 ± 11.2 -> a tie within noise; feasible seeds "
+            "105.0 (2/2 seeds) vs none feasible (0/2); (b) |J/d - 1| 0.00 vs 0.05 -> holds; (c) 1,000 steps "
+            "(2/2 seeds) vs never (0/2) -> holds") in text
+    assert "TRPO-PID" not in text and "CRPO projected" not in text  # not in the folder: no line
     # (a) 105 - 90 = 15, s.e. sqrt(5^2 / 1 + 0^2 / 1) = 5
     assert "CRPO - PDO = +15.0 ± 5.0 (s.e.) -> holds" in text
     assert "feasible seeds only: CRPO 105.0 (2/2 seeds) vs PDO 90.0 (2/2 seeds)" in text

@@ -15,6 +15,9 @@ reader can disagree with the rule and still use the numbers. Only the runs the r
 (finished and intact, see ``report``) enter. A claim whose variants are missing from the folder is
 skipped. The variants read are ``crpo`` and ``pdo`` (the algorithms' defaults)
 and, for (d) and (e), ``crpo-eta=<v>`` and ``pdo-dual_lr=<v>`` with the default run as one point.
+Where the folder also holds the baselines (``cpo``, ``trpo-pid``, ``ppo-lag``), the rules of (a)-(c)
+are applied again with each of them in PDO's place, for ``crpo`` and for
+``crpo-rectification=projected``.
 """
 
 from __future__ import annotations
@@ -27,6 +30,10 @@ from typing import Optional, Sequence
 from safe_suite.bench.report import GroupSummary, RunData, Statistic
 
 SWEEPS = {"d": ("crpo", "eta"), "e": ("pdo", "dual_lr")}
+CRPO_VARIANTS = {"crpo": "CRPO", "crpo-rectification=projected": "CRPO projected"}
+"""The CRPO variants that the baselines are set beside, with their names in the lines."""
+BASELINES = {"cpo": "CPO", "trpo-pid": "TRPO-PID", "ppo-lag": "PPO-Lag"}
+"""The baselines that take PDO's place in (a)-(c), with their names in the lines."""
 
 
 def _difference(a: Statistic, a_seeds: int, b: Statistic, b_seeds: int) -> tuple[float, float]:
@@ -99,43 +106,68 @@ def _steps_text(group: GroupSummary) -> str:
     return f"{group.steps_to_feasible.mean:,.0f} steps ({group.seeds_kept_feasible}/{group.seeds} seeds)"
 
 
+def _return_verdict(a: GroupSummary, b: GroupSummary) -> tuple[float, float, str]:
+    """Claim (a)'s rule on final returns: a - b, its standard error, and the verdict."""
+    diff, error = _difference(a.final_return, a.seeds, b.final_return, b.seeds)
+    if diff > error:
+        return diff, error, "holds"
+    return diff, error, "a tie within noise" if diff >= -error else "does not hold"
+
+
+def _tracking_verdict(a: GroupSummary, b: GroupSummary) -> str:
+    """Claim (b)'s rule: a's mean |J/d - 1| is the smaller."""
+    return "holds" if tracking_error(a) <= tracking_error(b) else "does not hold"
+
+
+def _feasible_verdict(a: GroupSummary, b: GroupSummary) -> str:
+    """Claim (c)'s rule: more seeds feasible and kept so; as many: sooner by more than 1 s.e."""
+    a_share, b_share = a.seeds_kept_feasible / a.seeds, b.seeds_kept_feasible / b.seeds
+    if a_share != b_share or a_share == 0:
+        return "holds" if a_share > b_share else "does not hold"
+    diff, error = _difference(a.steps_to_feasible, a.seeds_kept_feasible, b.steps_to_feasible, b.seeds_kept_feasible)
+    return "holds" if diff < -error else ("a tie within noise" if diff <= error else "does not hold")
+
+
+def _beside_line(crpo_name: str, crpo: GroupSummary, name: str, other: GroupSummary) -> str:
+    """Claims (a)-(c) with a baseline in PDO's place, on one line."""
+    diff, error, verdict = _return_verdict(crpo, other)
+    return (f"  {crpo_name} vs {name}: (a) return {crpo.final_return.mean:.1f} vs {other.final_return.mean:.1f}, "
+            f"{diff:+.1f} ± {error:.1f} -> {verdict}; feasible seeds {_feasible_return(crpo)} vs "
+            f"{_feasible_return(other)}; (b) |J/d - 1| {tracking_error(crpo):.2f} vs {tracking_error(other):.2f} "
+            f"-> {_tracking_verdict(crpo, other)}; (c) {_steps_text(crpo)} vs {_steps_text(other)} "
+            f"-> {_feasible_verdict(crpo, other)}")
+
+
 def check_claims(groups: Sequence[GroupSummary], defaults: dict[str, dict[str, float]]) -> str:
     """The claims' lines for every env of ``groups``; ``defaults[env][key]`` is the default run's
-    value of a swept key (eta, dual_lr), read from its config."""
+    value of a swept key (eta, dual_lr), read from its config. After (a)-(c) against PDO, the same
+    three rules put each baseline of the folder (``BASELINES``) in PDO's place, for CRPO and for its
+    projected variant (``crpo-rectification=projected``) where the folder has them."""
     lines = []
     for env_id in dict.fromkeys(g.env_id for g in groups):
         by_variant = {g.variant: g for g in groups if g.env_id == env_id}
         crpo, pdo = by_variant.get("crpo"), by_variant.get("pdo")
         lines.append(f"{env_id}:")
         if crpo and pdo:
-            diff, error = _difference(crpo.final_return, crpo.seeds, pdo.final_return, pdo.seeds)
-            if diff > error:
-                verdict = "holds"
-            elif diff >= -error:
-                verdict = "a tie within noise"
-            else:
-                verdict = "does not hold"
+            diff, error, verdict = _return_verdict(crpo, pdo)
             lines.append(
                 f"  (a) return: CRPO {crpo.final_return.format()} (feasible {crpo.feasible_fraction:.0%}) vs PDO "
                 f"{pdo.final_return.format()} (feasible {pdo.feasible_fraction:.0%}); CRPO - PDO = {diff:+.1f} ± "
                 f"{error:.1f} (s.e.) -> {verdict} (rule: holds above +1 s.e., fails below -1 s.e.); "
                 f"feasible seeds only: CRPO {_feasible_return(crpo)} vs PDO {_feasible_return(pdo)}")
-            crpo_error, pdo_error = tracking_error(crpo), tracking_error(pdo)
-            verdict = "holds" if crpo_error <= pdo_error else "does not hold"
             lines.append(
                 f"  (b) tracking: final J/d CRPO {_ratios_text(crpo)} vs PDO {_ratios_text(pdo)}; mean |J/d - 1| "
-                f"CRPO {crpo_error:.2f} vs PDO {pdo_error:.2f} -> {verdict} (rule: CRPO's is the smaller)")
-            crpo_share = crpo.seeds_kept_feasible / crpo.seeds
-            pdo_share = pdo.seeds_kept_feasible / pdo.seeds
-            if crpo_share != pdo_share or crpo_share == 0:
-                verdict = "holds" if crpo_share > pdo_share else "does not hold"
-            else:
-                diff, error = _difference(crpo.steps_to_feasible, crpo.seeds_kept_feasible,
-                                          pdo.steps_to_feasible, pdo.seeds_kept_feasible)
-                verdict = "holds" if diff < -error else ("a tie within noise" if diff <= error else "does not hold")
+                f"CRPO {tracking_error(crpo):.2f} vs PDO {tracking_error(pdo):.2f} -> {_tracking_verdict(crpo, pdo)} "
+                f"(rule: CRPO's is the smaller)")
             lines.append(
-                f"  (c) feasible and kept from: CRPO {_steps_text(crpo)} vs PDO {_steps_text(pdo)} -> {verdict} "
-                f"(rule: more seeds get there; as many: sooner by more than 1 s.e.)")
+                f"  (c) feasible and kept from: CRPO {_steps_text(crpo)} vs PDO {_steps_text(pdo)} -> "
+                f"{_feasible_verdict(crpo, pdo)} (rule: more seeds get there; as many: sooner by more than 1 s.e.)")
+        pairs = [(crpo_name, by_variant[crpo_variant], name, by_variant[variant])
+                 for crpo_variant, crpo_name in CRPO_VARIANTS.items() if crpo_variant in by_variant
+                 for variant, name in BASELINES.items() if variant in by_variant]
+        if pairs:
+            lines.append("  the same rules with a baseline in PDO's place (a: return; b: tracking; c: feasible sooner):")
+            lines.extend(_beside_line(*pair) for pair in pairs)
         for claim, (algo, key) in SWEEPS.items():
             points = sweep_groups([g for g in groups if g.env_id == env_id], algo, key,
                                   defaults.get(env_id, {}).get(key))
