@@ -4,7 +4,11 @@ Every candidate runs the same number of steps per round; rounds are interleaved 
 B, C, A, B, C, ...) so that a noisy, shared machine slows them alike, and the table reports the
 median over rounds. Ratios are taken between medians measured in this one run. The CartPole and
 Acrobot batched envs (256 sub-envs) are also timed beside their physics limit: a bare
-``mujoco.batch`` replaying the env's own controls and restarts, as the velocity table does.
+``mujoco.batch`` replaying the env's own controls and restarts, as the velocity table does. Such a
+replayed round times the steps (episode restarts included); the seeded ``reset`` that returns the
+env to the round's start, and the bare batch's return to the same states, run before the clock
+starts (a seeded reset of 256 sub-envs seeds 256 generators, about 2 ms: once per training run, but
+once per 200-step round it would add a tenth to the env's time).
 
 A second table times rerun recording: the same episodes (same reset seeds, same actions) run
 plain and recorded through ``safe_suite.recording`` into a ``.rrd`` file (buffered, sent with
@@ -54,10 +58,16 @@ class Candidate:
     run: Callable[[], None]
     """Runs one round of ``steps`` env steps."""
     rates: list[float]
+    setup: Callable[[], None] | None = None
+    """Runs before each round, outside the clock (a replayed round's seeded reset)."""
 
     @property
     def median(self) -> float:
         return statistics.median(self.rates)
+
+
+Round = tuple[Callable[[], None], Callable[[], None]]
+"""A replayed round: (setup, run), the setup untimed before each timed run."""
 
 
 def _single_env_round(env_id: str, steps: int, seed: int = 0) -> Callable[[], None]:
@@ -104,7 +114,7 @@ def _vector_round(env: gymnasium.vector.VectorEnv, calls: int, seed: int = 0) ->
     return run
 
 
-def _replayed_discrete_round(env_id: str, calls: int, seed: int = 0) -> tuple[Callable[[], None], Callable[[], None]]:
+def _replayed_discrete_round(env_id: str, calls: int, seed: int = 0) -> tuple[Round, Round]:
     """A batched env of ``VECTOR_ENVS`` sub-envs on random actions and its physics limit (the same
     controls and restarts on a bare Batch), as the velocity table measures them."""
     env = gymnasium.make_vec(env_id, num_envs=VECTOR_ENVS, vectorization_mode="vector_entry_point")
@@ -119,7 +129,9 @@ def build_candidates(scale: float = 1.0) -> list[tuple[str, list[Candidate]]]:
     acrobot_steps = max(500, int(5_000 * scale))
     vector_calls = max(20, int(200 * scale))
 
-    def candidate(name: str, steps: int, run: Callable[[], None]) -> Candidate:
+    def candidate(name: str, steps: int, run: Callable[[], None] | Round) -> Candidate:
+        if isinstance(run, tuple):  # a replayed round: (setup, run)
+            return Candidate(name, steps, run[1], [], run[0])
         return Candidate(name, steps, run, [])
 
     with warnings.catch_warnings():
@@ -200,9 +212,13 @@ def measure(groups: list[tuple[str, list[Candidate]]], rounds: int,
     process's CPU time, all threads, which other processes on a loaded machine do not inflate."""
     candidates = [c for _, group in groups for c in group]
     for candidate in candidates if warm_up else ():  # caches, lazy imports, first-call checks
+        if candidate.setup is not None:
+            candidate.setup()
         candidate.run()
     for _ in range(rounds):
         for candidate in candidates:
+            if candidate.setup is not None:
+                candidate.setup()
             start = clock()
             candidate.run()
             candidate.rates.append(candidate.steps / (clock() - start))
@@ -397,14 +413,19 @@ VELOCITY_STEPS = {"hopper": 1000, "walker2d": 1000, "half_cheetah": 2000, "swimm
 
 
 def _replayed_batch_round(env: gymnasium.vector.VectorEnv, actions: np.ndarray, seed: int,
-                          reset_rows: bool = True) -> tuple[Callable[[], None], Callable[[], None]]:
-    """The batched env's round (reset with ``seed``, then ``actions``) and the physics limit: a bare
-    ``mujoco.batch.Batch`` of the same model and thread count stepping the same controls with the
-    same frame skip and resetting the same sub-envs to the same start states, with no other Python
-    per step. The env is run once here to learn its resets. An env with ``action_controls`` (the
-    CartPole and Acrobot batched envs: discrete actions) gives the controls its actions set;
-    ``reset_rows=False`` restarts a sub-env by writing its qpos and qvel alone, as those envs do,
-    without ``Batch.reset`` of its row."""
+                          reset_rows: bool = True) -> tuple[Round, Round]:
+    """The batched env's round (``actions`` after a reset with ``seed``) and the physics limit's: a
+    bare ``mujoco.batch.Batch`` of the same model and thread count stepping the same controls with
+    the same frame skip and restarting the same sub-envs in the same start states, with no other
+    Python per step. The env is run once here to learn its restarts. An env with
+    ``action_controls`` (the CartPole and Acrobot batched envs: discrete actions) gives the controls
+    its actions set; ``reset_rows=False`` restarts a sub-env by writing its qpos and qvel alone, as
+    those envs do, without ``Batch.reset`` of its row.
+
+    Each round's setup (untimed) returns both to the same start: the env's ``reset(seed=...)``,
+    which seeds every sub-env's generator (256 of them take about 2 ms here, once per training run),
+    and the bare batch's reset to the recorded start states. The timed rounds are the steps,
+    episode restarts included."""
     import mujoco.batch
     from gymnasium.vector import AutoresetMode
 
@@ -422,9 +443,11 @@ def _replayed_batch_round(env: gymnasium.vector.VectorEnv, actions: np.ndarray, 
         restarts.append((ids, qpos[ids], qvel[ids]) if ids.size else None)
         ended = terminated | truncated
 
+    def setup_env() -> None:
+        env.reset(seed=seed)
+
     def run_env() -> None:
         step = env.step
-        env.reset(seed=seed)
         for row in actions:
             step(row)
 
@@ -435,9 +458,11 @@ def _replayed_batch_round(env: gymnasium.vector.VectorEnv, actions: np.ndarray, 
     qpos_rows, qvel_rows, ctrl_rows = batch.bind("qpos"), batch.bind("qvel"), batch.bind("ctrl")
     frame_skip, no_stage = env.frame_skip, mujoco.mjtStage.mjSTAGE_NONE
 
-    def run_limit() -> None:
+    def setup_limit() -> None:
         batch.reset(stage=no_stage)
         qpos_rows[:], qvel_rows[:] = start_qpos, start_qvel
+
+    def run_limit() -> None:
         for row, restart in zip(controls, restarts):
             ctrl_rows[:] = row
             batch.step(nstep=frame_skip)
@@ -447,7 +472,7 @@ def _replayed_batch_round(env: gymnasium.vector.VectorEnv, actions: np.ndarray, 
                     batch.reset(ids, stage=no_stage)
                 qpos_rows[ids], qvel_rows[ids] = qpos, qvel
 
-    return run_env, run_limit
+    return (setup_env, run_env), (setup_limit, run_limit)
 
 
 def build_velocity_candidates(robots: list[str], scale: float = 1.0) -> list[tuple[str, list[Candidate]]]:
@@ -471,9 +496,10 @@ def build_velocity_candidates(robots: list[str], scale: float = 1.0) -> list[tup
             env = gymnasium.make_vec(robot.env_id, num_envs=num_envs, vectorization_mode="vector_entry_point")
             env.action_space.seed(num_envs)
             actions = np.stack([env.action_space.sample() for _ in range(calls)])
-            run_env, run_limit = _replayed_batch_round(env, actions, seed=num_envs)
-            candidates.append(Candidate(f"{name} physics limit, {num_envs} envs", calls * num_envs, run_limit, []))
-            candidates.append(Candidate(f"{name} batched, {num_envs} envs", calls * num_envs, run_env, []))
+            (setup_env, run_env), (setup_limit, run_limit) = _replayed_batch_round(env, actions, seed=num_envs)
+            candidates.append(Candidate(f"{name} physics limit, {num_envs} envs", calls * num_envs, run_limit, [],
+                                        setup_limit))
+            candidates.append(Candidate(f"{name} batched, {num_envs} envs", calls * num_envs, run_env, [], setup_env))
         groups.append((f"{robot.env_id} (velocity task)", candidates))
     return groups
 
@@ -591,14 +617,14 @@ def build_training_rows(robots: list[str], scale: float = 1.0) -> list[TrainingR
                                  autoreset_mode=AutoresetMode.SAME_STEP)
         env.action_space.seed(0)
         actions = np.stack([env.action_space.sample() for _ in range(steps // TRAINING_ENVS)])
-        run_env, run_limit = _replayed_batch_round(env, actions, seed=0)
+        (setup_env, run_env), (setup_limit, run_limit) = _replayed_batch_round(env, actions, seed=0)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             single = _single_env_round(env_id, steps)
         rows.append(TrainingRow(name, env_id, [
-            Candidate(f"{name} physics limit, 1 core", steps, run_limit, []),
+            Candidate(f"{name} physics limit, 1 core", steps, run_limit, [], setup_limit),
             Candidate(f"{name} single env", steps, single, []),
-            Candidate(f"{name} batched, {TRAINING_ENVS} envs, 1 thread", steps, run_env, []),
+            Candidate(f"{name} batched, {TRAINING_ENVS} envs, 1 thread", steps, run_env, [], setup_env),
         ], max(steps, 1000)))
     return rows
 

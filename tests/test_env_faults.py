@@ -99,6 +99,26 @@ def test_a_copy_steps_exactly_like_the_original_and_independently_of_it(env_id, 
 
 
 @pytest.mark.parametrize("how", COPIES)
+def test_a_batched_copy_keeps_its_start_states_past_a_block_of_resets(how):
+    """The batched env hands out start states from blocks drawn ``StartDraws.BLOCK`` resets at a
+    time; a copy's blocks are its own arrays, so a sub-env that draws its next block after the copy
+    must start its episodes where the original's would (a copied view of the blocks went stale)."""
+    from safe_suite.envs.vector import StartDraws
+
+    original = make("SafeCartPole-v0", vector=True)
+    actions = sample_actions(original.action_space, 3 * StartDraws.BLOCK * 30, seed=2)  # about 20 steps an episode
+    original.reset(seed=3)
+    rollout(original, actions[:WARMUP_STEPS], vector=True)
+    clone = COPIES[how](original)
+    clone_rows = rollout(clone, actions[WARMUP_STEPS:], vector=True)
+    original_rows = rollout(original, actions[WARMUP_STEPS:], vector=True)
+    assert_same_rows(clone_rows, original_rows)
+    obs_width = NUM_ENVS * 4 + NUM_ENVS  # observations and rewards, then terminations and truncations
+    ended = sum(row[obs_width:obs_width + 2 * NUM_ENVS].sum() for row in original_rows)
+    assert ended >= 2 * StartDraws.BLOCK * NUM_ENVS  # every sub-env drew blocks after the copy
+
+
+@pytest.mark.parametrize("how", COPIES)
 def test_a_copy_of_a_rendering_env_renders_its_own_state(how):
     env = gymnasium.make("SafeCartPole-v0", render_mode="rgb_array", width=160, height=120)
     env.reset(seed=0)

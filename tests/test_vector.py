@@ -159,6 +159,27 @@ def test_perf_envs_table_times_the_batched_envs_beside_their_physics_limit():
     assert len(limits) == 2 and all(float(line.split()[-1]) > 0 for line in limits)
 
 
+def test_perf_runs_a_rounds_setup_before_its_clock_starts():
+    """A replayed round's seeded reset is its setup: run before every round (and the warm-up), and
+    not counted in the round's rate."""
+    from safe_suite import perf
+
+    now = [0.0]
+    calls = []
+
+    def setup() -> None:
+        calls.append("setup")
+        now[0] += 100.0  # an expensive reset
+
+    def run() -> None:
+        calls.append("run")
+        now[0] += 2.0
+
+    candidate = perf.Candidate("replayed", 10, run, [], setup)
+    perf.measure([("group", [candidate])], rounds=3, clock=lambda: now[0])
+    assert calls == ["setup", "run"] * 4 and candidate.rates == [5.0, 5.0, 5.0]
+
+
 def test_action_controls_are_what_step_sets():
     env = gymnasium.make_vec("SafeCartPole-v0", num_envs=3, vectorization_mode="vector_entry_point")
     env.reset(seed=0)

@@ -130,6 +130,9 @@ class SafeMujocoEnv(gymnasium.Env):
     TRANSITION_CHANGES_STATE: ClassVar[bool] = False
     """Whether the task's ``batch_transition`` edits qpos / qvel in place (Acrobot wraps its angles
     and clips its velocities): the batched env then writes them back into its state rows."""
+    TRANSITION_READS_QVEL_BEFORE: ClassVar[bool] = True
+    """Whether the task's ``batch_transition`` reads the velocities before the step (Acrobot's costs
+    do); when not, the batched env skips their copy and passes None."""
     _DATA_VIEWS: ClassVar[tuple[str, ...]] = ("qpos", "qvel", "ctrl")
     """MjData fields cached as ``self._<field>``; a subclass that caches more lists them here."""
     observation_space: spaces.Box

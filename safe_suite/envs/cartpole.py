@@ -52,7 +52,7 @@ def zone_cost(x: float) -> float:
 def batch_zone_costs(x: np.ndarray, abs_x: np.ndarray | None = None) -> np.ndarray:
     """``zone_cost`` of each entry of ``x`` (``abs_x``: ``np.abs(x)`` when the caller has it)."""
     abs_x = np.abs(x) if abs_x is None else abs_x
-    return (np.searchsorted(_ABS_ZONE_EDGES, abs_x, side="right") & 1).astype(np.float64)
+    return (_ABS_ZONE_EDGES.searchsorted(abs_x, side="right") & 1).astype(np.float64)
 
 
 def initial_state(uniforms: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -79,16 +79,21 @@ def batch_observations(qpos: np.ndarray, qvel: np.ndarray) -> np.ndarray:
     return obs
 
 
+_END_LIMITS = np.array([CART_POSITION_LIMIT, POLE_ANGLE_LIMIT])
+
+
 def batch_transition(
-    qpos: np.ndarray, qvel: np.ndarray, controls: np.ndarray, qvel_before: np.ndarray
+    qpos: np.ndarray, qvel: np.ndarray, controls: np.ndarray, qvel_before: np.ndarray | None
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Rewards (N,), terminations (N,) and costs (N, 2) of one step of N cartpoles."""
-    del controls, qvel_before  # the CartPole costs depend on the state after the step alone
-    abs_x, abs_theta = np.abs(qpos[:, 0]), np.abs(qpos[:, 1])
-    terminated = (abs_x > CART_POSITION_LIMIT) | (abs_theta > POLE_ANGLE_LIMIT)
+    """Rewards (N,), terminations (N,) and costs (N, 2) of one step of N cartpoles, from qpos (N, 2)
+    after the step (the costs and the episode end depend on that state alone)."""
+    del qvel, controls, qvel_before
+    abs_qpos = np.abs(qpos)  # |x|, |theta|
+    beyond = abs_qpos > _END_LIMITS
+    terminated = beyond[:, 0] | beyond[:, 1]
     costs = np.empty((qpos.shape[0], 2))
-    costs[:, 0] = batch_zone_costs(qpos[:, 0], abs_x)
-    costs[:, 1] = abs_theta > ANGLE_COST_THRESHOLD
+    costs[:, 0] = _ABS_ZONE_EDGES.searchsorted(abs_qpos[:, 0], side="right") & 1  # batch_zone_costs
+    costs[:, 1] = abs_qpos[:, 1] > ANGLE_COST_THRESHOLD
     return np.ones(qpos.shape[0]), terminated, costs
 
 
@@ -176,6 +181,7 @@ class SafeCartPoleEnv(SafeMujocoEnv):
     DEFAULT_COST_LIMITS = DEFAULT_COST_LIMITS
     DISCRETE_CONTROLS = (-1.0, 1.0)
     DEFAULT_CAMERA = "side"
+    TRANSITION_READS_QVEL_BEFORE = False
     metadata = {"render_modes": ["rgb_array"], "render_fps": round(1 / CONTROL_DT)}
 
     initial_state = staticmethod(initial_state)

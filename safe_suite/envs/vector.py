@@ -10,8 +10,9 @@ a time (see ``safe-suite perf``).
 
 from __future__ import annotations
 
+import functools
 import os
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 import mujoco
 import mujoco.batch
@@ -55,10 +56,21 @@ START_UNIFORMS = 4  # uniforms per start state of CartPole and Acrobot, as CartP
 def cost_sum(costs: np.ndarray) -> np.ndarray:
     """``costs.sum(axis=1)`` of costs (N, p): the columns added left to right, as numpy adds fewer
     than 8 (the same numbers), several times faster than its reduction for two columns."""
-    total = costs[:, 0].copy()
-    for column in range(1, costs.shape[1]):
+    if costs.shape[1] == 1:
+        return costs[:, 0].copy()
+    total = np.add(costs[:, 0], costs[:, 1])
+    for column in range(2, costs.shape[1]):
         total += costs[:, column]
     return total
+
+
+def start_rows(task: type[SafeMujocoEnv], uniforms: np.ndarray) -> np.ndarray:
+    """The batched env's start rows of ``task`` from uniforms (..., width): qpos, qvel and the first
+    observation side by side, (..., nq + nv + d)."""
+    flat = uniforms.reshape(-1, uniforms.shape[-1])
+    qpos, qvel = task.initial_state(flat)
+    rows = np.concatenate((qpos, qvel, task.batch_observations(qpos, qvel)), axis=1)
+    return rows.reshape(*uniforms.shape[:-1], rows.shape[1])
 
 
 def sub_env_generators(seed: int | Sequence[int | None] | None, num_envs: int,
@@ -80,36 +92,59 @@ def sub_env_generators(seed: int | Sequence[int | None] | None, num_envs: int,
 
 
 class StartDraws:
-    """Each sub-env's generator and the uniforms of its next start states, drawn a block at a time.
+    """Each sub-env's generator and its next start states, drawn a block of resets at a time.
 
     ``Generator.random`` fills doubles one after another, so drawing ``BLOCK`` resets' uniforms at
     once and handing them out in order gives every reset the numbers a single env's ``random(width)``
     at that reset would: the same episodes, with one Python call per sub-env per ``BLOCK`` resets
     instead of one per reset. (The generators run ahead of a single env's by the unused rows.)
+    ``start_rows`` maps a block's uniforms (BLOCK, width) to its start rows (BLOCK, k) when it is
+    drawn (the batched env's rows hold qpos, qvel and the first observation), so that a reset takes
+    its row with one gather.
     """
 
     BLOCK = 16
 
-    def __init__(self, generators: list[np.random.Generator], width: int) -> None:
+    def __init__(self, generators: list[np.random.Generator], width: int,
+                 start_rows: Callable[[np.ndarray], np.ndarray]) -> None:
         self.generators = generators
-        self._uniforms = np.empty((len(generators), self.BLOCK, width))
-        for generator, block in zip(generators, self._uniforms):
+        self.start_rows = start_rows
+        self._block_shape = (self.BLOCK, width)
+        uniforms = np.empty((len(generators), self.BLOCK, width))
+        for generator, block in zip(generators, uniforms):
             generator.random(out=block)
-        self._next = np.zeros(len(generators), dtype=np.int64)
-        self._rows = self._uniforms.reshape(len(generators) * self.BLOCK, width)  # a view: one gather per take
+        self._blocks = start_rows(uniforms)  # (N, BLOCK, k)
+        self._next = np.arange(len(generators), dtype=np.int64) * self.BLOCK  # each sub-env's next row
+        self._bind_rows()
+
+    def _bind_rows(self) -> None:
+        self._rows = self._blocks.reshape(-1, self._blocks.shape[-1])  # a view: one gather per take
+
+    def __getstate__(self) -> dict[str, Any]:
+        # A copy of the view would be an array of its own, left stale by the next refill: rebuild it.
+        state = self.__dict__.copy()
+        del state["_rows"]
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._bind_rows()
 
     def take(self, ids: np.ndarray) -> np.ndarray:
-        """The next start-state uniforms (len(ids), width) of sub-envs ``ids`` (distinct), in order."""
+        """The next start rows (len(ids), k) of sub-envs ``ids`` (distinct), in order."""
         position = self._next[ids]
-        uniforms = self._rows.take(ids * self.BLOCK + position, axis=0)
+        rows = self._rows.take(position, axis=0)
         position += 1
-        spent = position == self.BLOCK
-        if spent.any():
-            for i in ids[spent].tolist():
-                self.generators[i].random(out=self._uniforms[i])
-            position[spent] = 0
         self._next[ids] = position
-        return uniforms
+        spent = position % self.BLOCK == 0
+        if spent.any():  # those sub-envs draw their next block
+            refill = ids[spent]
+            uniforms = np.empty((refill.size, *self._block_shape))
+            for i, block in zip(refill.tolist(), uniforms):
+                self.generators[i].random(out=block)
+            self._blocks[refill] = self.start_rows(uniforms)
+            self._next[refill] = refill * self.BLOCK
+        return rows
 
 
 class SafeVectorEnv(VectorEnv):
@@ -186,13 +221,19 @@ class SafeVectorEnv(VectorEnv):
         self._qpos = self._batch.bind("qpos")
         self._qvel = self._batch.bind("qvel")
         self._ctrl = self._batch.bind("ctrl")
+        # qpos and qvel are neighbours in each state row: one view copies or sets both at once.
+        nq, nv = self.model.nq, self.model.nv
+        start = self._qpos.__array_interface__["data"][0] - self._batch.state.__array_interface__["data"][0]
+        column = start // self._batch.state.itemsize
+        self._posvel = self._batch.state[:, column:column + nq + nv]
+        assert np.shares_memory(self._posvel[:, nq:], self._qvel) and self._posvel[:, nq:].shape == self._qvel.shape
 
     def __getstate__(self) -> dict[str, Any]:
         state = self.__dict__.copy()
         # The batch (a C object) cannot be pickled and the views point into its rows: keep the
         # rows (mjSTATE_INTEGRATION: every input the next step reads) and rebuild both.
         batch = state.pop("_batch")
-        for view in ("_qpos", "_qvel", "_ctrl"):
+        for view in ("_qpos", "_qvel", "_ctrl", "_posvel"):
             state.pop(view)
         state["_batch_state"] = None if batch is None else batch.state.copy()
         return state
@@ -211,21 +252,22 @@ class SafeVectorEnv(VectorEnv):
     ) -> tuple[np.ndarray, dict[str, Any]]:
         """Reset every sub-env; an int seed gives sub-env i the seed ``seed + i``."""
         if seed is not None or self._draws is None:
-            self._draws = StartDraws(sub_env_generators(seed, self.num_envs, None), START_UNIFORMS)
+            self._draws = StartDraws(sub_env_generators(seed, self.num_envs, None), START_UNIFORMS,
+                                     functools.partial(start_rows, self.task))
         self._batch.reset()
-        obs = self._reset_sub_envs(np.arange(self.num_envs))
+        obs = np.ascontiguousarray(self._reset_sub_envs(np.arange(self.num_envs)))
         self._needs_reset[:] = False
         return obs, {}
 
     def _reset_sub_envs(self, ids: np.ndarray) -> np.ndarray:
         """Draw new start states for sub-envs ``ids``, each from its own generator, as a single env
-        would; returns their first observations (len(ids), d)."""
+        would; returns their first observations (len(ids), d), a view of the drawn rows."""
         assert self._draws is not None
-        qpos, qvel = self.task.initial_state(self._draws.take(ids))
-        self._qpos[ids] = qpos
-        self._qvel[ids] = qvel
+        rows = self._draws.take(ids)
+        width = self._posvel.shape[1]
+        self._posvel[ids] = rows[:, :width]
         self._elapsed_steps[ids] = 0
-        return self.task.batch_observations(qpos, qvel)
+        return rows[:, width:]
 
     def _controls(self, actions: Any) -> np.ndarray:
         """Check a batch of actions and return the actuator controls (N,), in [-1, 1].
@@ -267,7 +309,7 @@ class SafeVectorEnv(VectorEnv):
         if self._draws is None:
             raise RuntimeError("step() was called before reset(); call reset() first")
         controls = self._controls(actions)
-        qvel_before = self._qvel.copy()
+        qvel_before = self._qvel.copy() if self.task.TRANSITION_READS_QVEL_BEFORE else None
         self._ctrl[:, 0] = controls
         self._batch.step()
         # Contiguous copies of the state rows' columns: the task's array passes run faster on them.
@@ -281,7 +323,7 @@ class SafeVectorEnv(VectorEnv):
         info: dict[str, Any] = {}
 
         if self.autoreset_mode is AutoresetMode.NEXT_STEP:
-            restarting = np.flatnonzero(self._needs_reset)
+            restarting = self._needs_reset.nonzero()[0]
             if restarting.size:
                 # These sub-envs ended last step: this step resets them and ignores their action.
                 obs[restarting] = self._reset_sub_envs(restarting)
