@@ -177,6 +177,9 @@ class TrainConfig:
     """CRPO step: 'plain' (Algorithm 1) or 'projected' (this suite's variant: a cost step may not lower the reward or
     raise another cost above d - eta, and a reward step may not raise a cost above d - eta, to first order;
     docs/crpo_projected.md)."""
+    projection_band: Optional[float] = None
+    """CRPO rectification='projected': the band b of the protected costs, J_i > d_i - b (the stepped cost excepted);
+    unset = eta. The choice of the step (line 5) keeps eta."""
     projection_min_kept: float = 0.0
     """CRPO rectification='projected': a step whose projected direction keeps less than this share of the
     natural direction's Fisher length drops its protections and takes the plain step; 0 = always projected."""
@@ -274,6 +277,8 @@ class TrainConfig:
                self.crpo_rule)
         _check(self.crpo_estimate in CRPO_ESTIMATES, "crpo_estimate",
                f"one of {', '.join(CRPO_ESTIMATES)}", self.crpo_estimate)
+        _check(self.projection_band is None or (math.isfinite(self.projection_band) and self.projection_band >= 0),
+               "projection_band", "a non-negative number or unset", self.projection_band)
         _check(0.0 <= self.projection_min_kept <= 1.0, "projection_min_kept", "a number in [0, 1]",
                self.projection_min_kept)
         _check(self.rectification in RECTIFICATIONS, "rectification",

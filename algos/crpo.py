@@ -13,9 +13,10 @@ kept with probability 1/k.
 ``rectification="projected"`` is this suite's variant, not the paper's: no step may make worse, to
 first order, what the other steps are there to protect. A cost step keeps only the part of its
 natural direction that neither lowers the reward nor raises another cost near its limit
-(J_j > d_j - eta); a reward step (taken while every J_i <= d_i + eta) does not raise a cost near
-its limit. ``trpo_step`` does the projection, in the Fisher metric; ``docs/crpo_cartpole.md`` says
-why the variant exists, ``docs/crpo_projected.md`` why it protects more than the reward.
+(J_j > d_j - b, the band b = eta unless ``projection_band`` sets it); a reward step (taken while
+every J_i <= d_i + eta) does not raise a cost near its limit. ``trpo_step`` does the projection,
+in the Fisher metric; ``docs/crpo_cartpole.md`` says why the variant exists,
+``docs/crpo_projected.md`` why it protects more than the reward.
 """
 
 from __future__ import annotations
@@ -34,13 +35,14 @@ class CRPOWeighting:
     """Reward step when every constraint holds within eta, else a step lowering one violated cost."""
 
     def __init__(self, cost_names: Sequence[str], cost_limits: np.ndarray, eta: float, rule: str,
-                 rectification: str, min_kept: float = 0.0):
+                 rectification: str, min_kept: float = 0.0, band: float | None = None):
         self.cost_names = tuple(cost_names)
         self.cost_limits = np.asarray(cost_limits, dtype=np.float64)
         self.eta = eta
         self.rule = rule
         self.rectification = rectification
         self.min_kept = min_kept
+        self.band = eta if band is None else band
         self.n0_size = 0  # |N_0|, the iterations that took a reward step
         self.last_label = ""
 
@@ -48,10 +50,11 @@ class CRPOWeighting:
         weights = np.zeros(1 + len(self.cost_names))
         violated = choose_constraint(estimates, self.cost_limits, self.eta, self.rule, rng)
         projected = self.rectification == "projected"
-        # The projected variant's protected costs: those within eta of their limits or above, the
-        # target excepted (docs/crpo_projected.md: protecting only those above d_i lets a reward step
-        # or another cost's step push them over, and the next step must undo it).
-        near = np.flatnonzero(np.asarray(estimates) > self.cost_limits - self.eta)
+        # The projected variant's protected costs: those within the band (eta unless projection_band
+        # sets it) of their limits or above, the target excepted (docs/crpo_projected.md: protecting
+        # only those above d_i lets a reward step or another cost's step push them over, and the
+        # next step must undo it).
+        near = np.flatnonzero(np.asarray(estimates) > self.cost_limits - self.band)
         over = tuple(int(i) for i in near if i != violated) if projected else ()
         if violated is None:
             self.n0_size += 1  # line 6: w_t joins N_0

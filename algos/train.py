@@ -266,7 +266,7 @@ def build_state(config: TrainConfig, venv) -> TrainingState:
     if config.algo == "crpo":
         weighting: WeightingRule = CRPOWeighting(venv.cost_names, limits, config.eta,
                                                  config.crpo_rule, config.rectification,
-                                                 config.projection_min_kept)
+                                                 config.projection_min_kept, config.projection_band)
     elif config.algo == "pdo" and config.dual_optimizer == "sgd":
         weighting = PDOWeighting(venv.cost_names, limits, float(config.dual_lr))
     elif config.algo == "trpo-pid":

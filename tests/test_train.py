@@ -191,6 +191,7 @@ def _cli(capsys, *argv):
     (["--algo", "crpo", "--env", "SafeCartPole-v0", "--set", "etta=1"], "valid keys: algo, env_id"),
     (["--algo", "crpo", "--env", "SafeCartPole-v0", "--set", "eta=big"], "bad value for eta"),
     (["--algo", "crpo", "--env", "SafeCartPole-v0", "--set", "crpo_rule=best"], "crpo_rule must be one of"),
+    (["--algo", "crpo", "--env", "SafeCartPole-v0", "--set", "projection_band=-1"], "projection_band must be"),
     (["--algo", "crpo", "--env", "SafeAcrobot-v0", "--steps-per-iteration", "400"], "episode limit of 500"),
     (["--algo", "crpo", "--env", "SafeCartPole-v0", "--rerun", "spawn"], "save:PATH.rrd"),
 ])

@@ -72,6 +72,22 @@ def test_crpo_projected_protects_the_reward_and_the_costs_near_their_limits():
     assert weighting.target(np.array([29.0, 9.0]), rng()).preserve_costs == ()
 
 
+def test_crpo_projection_band_sets_which_costs_are_protected():
+    """projection_band b protects the costs with J_i > d_i - b (the stepped one excepted); the choice of the
+    step stays Algorithm 1's (eta); unset, b = eta."""
+    wide = CRPOWeighting(("zone", "angle"), LIMITS, 0.5, "max", "projected", band=10.0)
+    reward = wide.target(np.array([25.0, 0.0]), rng())  # zone 5 below its limit; angle 10 below: d - b
+    assert reward.label == "reward" and reward.preserve_costs == (0,)
+    assert wide.target(np.array([25.0, 0.5]), rng()).preserve_costs == (0, 1)
+    assert wide.target(np.array([20.0, 0.0]), rng()).preserve_costs == ()  # exactly d - b: free
+    zone = wide.target(np.array([31.0, 0.5]), rng())
+    assert zone.label == "zone" and zone.preserve_reward and zone.preserve_costs == (1,)
+    assert wide.target(np.array([30.4, 9.0]), rng()).label == "reward"  # within eta: still a reward step
+    unset = CRPOWeighting(("zone", "angle"), LIMITS, 0.5, "max", "projected", band=None)
+    assert unset.target(np.array([29.7, 9.0]), rng()).preserve_costs == (0,)
+    assert unset.target(np.array([29.0, 9.0]), rng()).preserve_costs == ()
+
+
 def test_crpo_output_policy_is_uniform_over_n0():
     """Reservoir sampling: over many runs of 8 reward steps, each is kept as w_out about 1/8 of the time."""
     counts = np.zeros(8)
