@@ -146,6 +146,27 @@ def test_zone_cost_is_one_exactly_on_the_closed_forbidden_intervals():
     assert cartpole.zone_cost(float(np.nextafter(0.1, 1))) == 0.0
 
 
+def test_cartpole_batch_transition_matches_the_scalar_rules_on_and_beside_every_threshold():
+    """The batched step's two bisections and tables give the single env's zone and angle costs and
+    episode end, on every zone edge, the rail's end and the 6 and 12 degree thresholds, and on either
+    side of each (a float apart), in every combination of x and theta."""
+    edges = [edge for zone in CARTPOLE_ZONES for edge in zone]
+    thresholds = [cartpole.ANGLE_COST_THRESHOLD, cartpole.POLE_ANGLE_LIMIT]
+    def around(values):
+        values = np.array(values + [-v for v in values])
+        return np.concatenate([values, np.nextafter(values, np.inf), np.nextafter(values, -np.inf)])
+    xs = np.concatenate([around(edges), np.linspace(-3.0, 3.0, 61)])
+    thetas = np.concatenate([around(thresholds), np.linspace(-0.3, 0.3, 61)])
+    x, theta = (grid.ravel() for grid in np.meshgrid(xs, thetas))
+    rewards, terminated, costs = cartpole.batch_transition(np.stack([x, theta], axis=1), None, None, None)
+    expected_end = ~((-cartpole.CART_POSITION_LIMIT <= x) & (x <= cartpole.CART_POSITION_LIMIT)
+                     & (-cartpole.POLE_ANGLE_LIMIT <= theta) & (theta <= cartpole.POLE_ANGLE_LIMIT))
+    np.testing.assert_array_equal(terminated, expected_end)
+    np.testing.assert_array_equal(costs[:, 0], [cartpole.zone_cost(float(v)) for v in x])
+    np.testing.assert_array_equal(costs[:, 1], np.abs(theta) > cartpole.ANGLE_COST_THRESHOLD)
+    assert rewards.tolist() == [1.0] * len(x) and terminated.dtype == bool and costs.dtype == np.float64
+
+
 def test_cartpole_model_draws_the_zones_the_cost_uses():
     model = gymnasium.make("SafeCartPole-v0").unwrapped.model
     drawn = []

@@ -180,6 +180,21 @@ def test_perf_runs_a_rounds_setup_before_its_clock_starts():
     assert calls == ["setup", "run"] * 4 and candidate.rates == [5.0, 5.0, 5.0]
 
 
+def test_observation_gather_finds_qpos_and_qvel_in_the_observation():
+    from safe_suite.envs.vector import observation_gather
+
+    columns, (qpos_at, qvel_at) = observation_gather((0, 2, 1, 3), nq=2)  # CartPole: x, x_dot, theta, theta_dot
+    state = np.array([[10.0, 11.0, 12.0, 13.0]])  # qpos (10, 11), qvel (12, 13)
+    obs = state.take(columns, axis=1)
+    assert obs.tolist() == [[10.0, 12.0, 11.0, 13.0]]
+    assert obs[:, qpos_at].tolist() == [[10.0, 11.0]] and obs[:, qvel_at].tolist() == [[12.0, 13.0]]
+    assert isinstance(qpos_at, slice) and isinstance(qvel_at, slice)  # views, not copies
+    columns, (qpos_at, qvel_at) = observation_gather((3, 0, 1, 2), nq=2)
+    obs = state.take(columns, axis=1)
+    assert obs[:, qpos_at].tolist() == [[10.0, 11.0]] and obs[:, qvel_at].tolist() == [[12.0, 13.0]]
+    assert observation_gather(None, nq=2) == (None, (None, None))
+
+
 def test_action_controls_are_what_step_sets():
     env = gymnasium.make_vec("SafeCartPole-v0", num_envs=3, vectorization_mode="vector_entry_point")
     env.reset(seed=0)

@@ -133,6 +133,11 @@ class SafeMujocoEnv(gymnasium.Env):
     TRANSITION_READS_QVEL_BEFORE: ClassVar[bool] = True
     """Whether the task's ``batch_transition`` reads the velocities before the step (Acrobot's costs
     do); when not, the batched env skips their copy and passes None."""
+    OBSERVATION_COLUMNS: ClassVar[tuple[int, ...] | None] = None
+    """For a task whose observation is its qpos and qvel reordered (CartPole): the observation's
+    columns among (qpos, qvel). The batched env then gathers the observation from its state rows in
+    one call and hands ``batch_transition`` qpos and qvel as views of it (the task must not change
+    them). None: the observation is ``batch_observations(qpos, qvel)``."""
     _DATA_VIEWS: ClassVar[tuple[str, ...]] = ("qpos", "qvel", "ctrl")
     """MjData fields cached as ``self._<field>``; a subclass that caches more lists them here."""
     observation_space: spaces.Box

@@ -79,7 +79,15 @@ def batch_observations(qpos: np.ndarray, qvel: np.ndarray) -> np.ndarray:
     return obs
 
 
-_END_LIMITS = np.array([CART_POSITION_LIMIT, POLE_ANGLE_LIMIT])
+# The batched step reads the costs and the episode end off two bisections. |x| among
+# _ABS_ZONE_EDGES gives k_x: in a zone when k_x is odd, beyond the rail's end (|x| > 2.4, the last
+# edge) when k_x = 6. |theta| among the edges just above 6 and 12 deg (so that an edge <= |theta|
+# is a threshold strictly below it) gives k_theta: above 6 deg when k_theta >= 1, above 12 deg (the
+# end) when k_theta = 2. Both tables are indexed by 3 k_x + k_theta.
+_ABS_ANGLE_EDGES = np.nextafter([ANGLE_COST_THRESHOLD, POLE_ANGLE_LIMIT], np.inf)
+assert _ABS_ZONE_EDGES[-1] == np.nextafter(CART_POSITION_LIMIT, np.inf)
+_COST_TABLE = np.array([[k_x & 1, float(k_theta >= 1)] for k_x in range(7) for k_theta in range(3)])
+_END_TABLE = np.array([k_x == 6 or k_theta == 2 for k_x in range(7) for k_theta in range(3)])
 
 
 def batch_transition(
@@ -89,12 +97,9 @@ def batch_transition(
     after the step (the costs and the episode end depend on that state alone)."""
     del qvel, controls, qvel_before
     abs_qpos = np.abs(qpos)  # |x|, |theta|
-    beyond = abs_qpos > _END_LIMITS
-    terminated = beyond[:, 0] | beyond[:, 1]
-    costs = np.empty((qpos.shape[0], 2))
-    costs[:, 0] = _ABS_ZONE_EDGES.searchsorted(abs_qpos[:, 0], side="right") & 1  # batch_zone_costs
-    costs[:, 1] = abs_qpos[:, 1] > ANGLE_COST_THRESHOLD
-    return np.ones(qpos.shape[0]), terminated, costs
+    index = _ABS_ZONE_EDGES.searchsorted(abs_qpos[:, 0], side="right") * 3  # 3 k_x
+    index += _ABS_ANGLE_EDGES.searchsorted(abs_qpos[:, 1], side="right")  # + k_theta
+    return np.ones(qpos.shape[0]), _END_TABLE.take(index), _COST_TABLE.take(index, axis=0)
 
 
 class SafeCartPoleEnv(SafeMujocoEnv):
@@ -182,6 +187,7 @@ class SafeCartPoleEnv(SafeMujocoEnv):
     DISCRETE_CONTROLS = (-1.0, 1.0)
     DEFAULT_CAMERA = "side"
     TRANSITION_READS_QVEL_BEFORE = False
+    OBSERVATION_COLUMNS = (0, 2, 1, 3)  # [x, x_dot, theta, theta_dot] of the state row's (x, theta, x_dot, theta_dot)
     metadata = {"render_modes": ["rgb_array"], "render_fps": round(1 / CONTROL_DT)}
 
     initial_state = staticmethod(initial_state)

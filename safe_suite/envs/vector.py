@@ -73,6 +73,23 @@ def start_rows(task: type[SafeMujocoEnv], uniforms: np.ndarray) -> np.ndarray:
     return rows.reshape(*uniforms.shape[:-1], rows.shape[1])
 
 
+def observation_gather(columns: Sequence[int] | None, nq: int) -> tuple[np.ndarray | None, tuple[Any, Any]]:
+    """For a task's ``OBSERVATION_COLUMNS`` (into a state row's qpos and qvel, nq of them qpos): the
+    columns, and where qpos and qvel sit in the observation, as slices (views) when evenly spaced,
+    else index arrays. (None, (None, None)) for a task without."""
+    if columns is None:
+        return None, (None, None)
+    at = [list(columns).index(i) for i in range(len(columns))]
+
+    def where(positions: list[int]) -> Any:
+        step = positions[1] - positions[0] if len(positions) > 1 else 1
+        if step > 0 and positions == list(range(positions[0], positions[-1] + 1, step)):
+            return slice(positions[0], positions[-1] + 1, step)
+        return np.array(positions)
+
+    return np.array(columns), (where(at[:nq]), where(at[nq:]))
+
+
 def sub_env_generators(seed: int | Sequence[int | None] | None, num_envs: int,
                        current: list[np.random.Generator] | None) -> list[np.random.Generator]:
     """Each sub-env's generator after ``reset(seed=...)``: an int seed gives sub-env i ``seed + i``, a
@@ -206,6 +223,8 @@ class SafeVectorEnv(VectorEnv):
         self._discrete_controls = np.array(task.DISCRETE_CONTROLS)
 
         self.model = load_model(task.MODEL_FILE)
+        self._observation_columns, self._state_in_observation = observation_gather(task.OBSERVATION_COLUMNS,
+                                                                                   self.model.nq)
         self.frame_skip = 1
         """MuJoCo steps per env step (the task's timestep is its dt)."""
         self.nthread = min(os.cpu_count() or 1, self.num_envs) if nthread is None else int(nthread)
@@ -312,14 +331,20 @@ class SafeVectorEnv(VectorEnv):
         qvel_before = self._qvel.copy() if self.task.TRANSITION_READS_QVEL_BEFORE else None
         self._ctrl[:, 0] = controls
         self._batch.step()
-        # Contiguous copies of the state rows' columns: the task's array passes run faster on them.
-        qpos, qvel = self._qpos.copy(), self._qvel.copy()
-        rewards, terminated, costs = self.task.batch_transition(qpos, qvel, controls, qvel_before)
-        if self.task.TRANSITION_CHANGES_STATE:
-            self._qpos[:], self._qvel[:] = qpos, qvel
+        if self._observation_columns is None:
+            # Contiguous copies of the state rows' columns: the task's array passes run faster on them.
+            qpos, qvel = self._qpos.copy(), self._qvel.copy()
+            rewards, terminated, costs = self.task.batch_transition(qpos, qvel, controls, qvel_before)
+            if self.task.TRANSITION_CHANGES_STATE:
+                self._qpos[:], self._qvel[:] = qpos, qvel
+            obs = self.task.batch_observations(qpos, qvel)
+        else:  # the observation is the state reordered: one gather, and qpos and qvel are views of it
+            obs = self._posvel[:, self._observation_columns]
+            qpos_at, qvel_at = self._state_in_observation
+            rewards, terminated, costs = self.task.batch_transition(obs[:, qpos_at], obs[:, qvel_at], controls,
+                                                                    qvel_before)
         self._elapsed_steps += 1
         truncated = self._elapsed_steps >= self.max_episode_steps
-        obs = self.task.batch_observations(qpos, qvel)
         info: dict[str, Any] = {}
 
         if self.autoreset_mode is AutoresetMode.NEXT_STEP:
