@@ -225,6 +225,9 @@ class SafeVectorEnv(VectorEnv):
         self.model = load_model(task.MODEL_FILE)
         self._observation_columns, self._state_in_observation = observation_gather(task.OBSERVATION_COLUMNS,
                                                                                    self.model.nq)
+        if task.OBSERVATION_COLUMNS is not None and task.TRANSITION_CHANGES_STATE:
+            raise TypeError(f"{task.__name__}: OBSERVATION_COLUMNS needs a batch_transition that leaves qpos and qvel as "
+                            "they are (TRANSITION_CHANGES_STATE = False)")
         self.frame_skip = 1
         """MuJoCo steps per env step (the task's timestep is its dt)."""
         self.nthread = min(os.cpu_count() or 1, self.num_envs) if nthread is None else int(nthread)
