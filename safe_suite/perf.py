@@ -7,8 +7,8 @@ Acrobot batched envs (256 sub-envs) are also timed beside their physics limit: a
 ``mujoco.batch`` replaying the env's own controls and restarts, as the velocity table does. Such a
 replayed round times the steps (episode restarts included); the seeded ``reset`` that returns the
 env to the round's start, and the bare batch's return to the same states, run before the clock
-starts (a seeded reset of 256 sub-envs seeds 256 generators, about 2 ms: once per training run, but
-once per 200-step round it would add a tenth to the env's time).
+starts (a seeded reset of 256 sub-envs takes about 3.6 ms here, half of it seeding 256 generators:
+once per training run, but once per 200-step CartPole round it added about 7% to the env's time).
 
 A second table times rerun recording: the same episodes (same reset seeds, same actions) run
 plain and recorded through ``safe_suite.recording`` into a ``.rrd`` file (buffered, sent with
@@ -48,6 +48,10 @@ VECTOR_ENVS = 256
 DISCRETE_BATCHED_GOAL = 0.85  # CartPole / Acrobot batched env / bare mujoco.batch on the same controls and restarts
 
 
+Round = tuple[Callable[[], None], Callable[[], None]]
+"""A replayed round: (setup, run), the setup untimed before each timed run."""
+
+
 @dataclass
 class Candidate:
     """One row of the table: a way of stepping an env, timed ``steps`` env-steps per round."""
@@ -65,9 +69,11 @@ class Candidate:
     def median(self) -> float:
         return statistics.median(self.rates)
 
-
-Round = tuple[Callable[[], None], Callable[[], None]]
-"""A replayed round: (setup, run), the setup untimed before each timed run."""
+    @classmethod
+    def replayed(cls, name: str, steps: int, round_: Round) -> Candidate:
+        """A candidate of a replayed round (setup, run), the setup outside the clock."""
+        setup, run = round_
+        return cls(name, steps, run, [], setup)
 
 
 def _single_env_round(env_id: str, steps: int, seed: int = 0) -> Callable[[], None]:
@@ -129,9 +135,7 @@ def build_candidates(scale: float = 1.0) -> list[tuple[str, list[Candidate]]]:
     acrobot_steps = max(500, int(5_000 * scale))
     vector_calls = max(20, int(200 * scale))
 
-    def candidate(name: str, steps: int, run: Callable[[], None] | Round) -> Candidate:
-        if isinstance(run, tuple):  # a replayed round: (setup, run)
-            return Candidate(name, steps, run[1], [], run[0])
+    def candidate(name: str, steps: int, run: Callable[[], None]) -> Candidate:
         return Candidate(name, steps, run, [])
 
     with warnings.catch_warnings():
@@ -171,8 +175,9 @@ def build_candidates(scale: float = 1.0) -> list[tuple[str, list[Candidate]]]:
                     sync_calls * VECTOR_ENVS,
                     _vector_round(cartpole_sync, sync_calls),
                 ),
-                candidate("SafeCartPole-v0 batched, replayed", vector_calls * VECTOR_ENVS, cartpole_env),
-                candidate("CartPole physics limit (bare mujoco.batch)", vector_calls * VECTOR_ENVS, cartpole_limit),
+                Candidate.replayed("SafeCartPole-v0 batched, replayed", vector_calls * VECTOR_ENVS, cartpole_env),
+                Candidate.replayed("CartPole physics limit (bare mujoco.batch)", vector_calls * VECTOR_ENVS,
+                                   cartpole_limit),
             ],
         ),
         (
@@ -196,8 +201,9 @@ def build_candidates(scale: float = 1.0) -> list[tuple[str, list[Candidate]]]:
                     max(2, sync_calls // 4) * VECTOR_ENVS,
                     _vector_round(acrobot_sync, max(2, sync_calls // 4)),
                 ),
-                candidate("SafeAcrobot-v0 batched, replayed", vector_calls * VECTOR_ENVS // 4, acrobot_env),
-                candidate("Acrobot physics limit (bare mujoco.batch)", vector_calls * VECTOR_ENVS // 4, acrobot_limit),
+                Candidate.replayed("SafeAcrobot-v0 batched, replayed", vector_calls * VECTOR_ENVS // 4, acrobot_env),
+                Candidate.replayed("Acrobot physics limit (bare mujoco.batch)", vector_calls * VECTOR_ENVS // 4,
+                                   acrobot_limit),
             ],
         ),
     ]
@@ -496,10 +502,9 @@ def build_velocity_candidates(robots: list[str], scale: float = 1.0) -> list[tup
             env = gymnasium.make_vec(robot.env_id, num_envs=num_envs, vectorization_mode="vector_entry_point")
             env.action_space.seed(num_envs)
             actions = np.stack([env.action_space.sample() for _ in range(calls)])
-            (setup_env, run_env), (setup_limit, run_limit) = _replayed_batch_round(env, actions, seed=num_envs)
-            candidates.append(Candidate(f"{name} physics limit, {num_envs} envs", calls * num_envs, run_limit, [],
-                                        setup_limit))
-            candidates.append(Candidate(f"{name} batched, {num_envs} envs", calls * num_envs, run_env, [], setup_env))
+            env_round, limit_round = _replayed_batch_round(env, actions, seed=num_envs)
+            candidates.append(Candidate.replayed(f"{name} physics limit, {num_envs} envs", calls * num_envs, limit_round))
+            candidates.append(Candidate.replayed(f"{name} batched, {num_envs} envs", calls * num_envs, env_round))
         groups.append((f"{robot.env_id} (velocity task)", candidates))
     return groups
 
@@ -617,14 +622,14 @@ def build_training_rows(robots: list[str], scale: float = 1.0) -> list[TrainingR
                                  autoreset_mode=AutoresetMode.SAME_STEP)
         env.action_space.seed(0)
         actions = np.stack([env.action_space.sample() for _ in range(steps // TRAINING_ENVS)])
-        (setup_env, run_env), (setup_limit, run_limit) = _replayed_batch_round(env, actions, seed=0)
+        env_round, limit_round = _replayed_batch_round(env, actions, seed=0)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             single = _single_env_round(env_id, steps)
         rows.append(TrainingRow(name, env_id, [
-            Candidate(f"{name} physics limit, 1 core", steps, run_limit, [], setup_limit),
+            Candidate.replayed(f"{name} physics limit, 1 core", steps, limit_round),
             Candidate(f"{name} single env", steps, single, []),
-            Candidate(f"{name} batched, {TRAINING_ENVS} envs, 1 thread", steps, run_env, [], setup_env),
+            Candidate.replayed(f"{name} batched, {TRAINING_ENVS} envs, 1 thread", steps, env_round),
         ], max(steps, 1000)))
     return rows
 
