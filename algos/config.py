@@ -180,6 +180,12 @@ class TrainConfig:
     projection_band: Optional[float] = None
     """CRPO rectification='projected': the band b of the protected costs, J_i > d_i - b (the stepped cost excepted);
     unset = eta. The choice of the step (line 5) keeps eta."""
+    projection_slack: float = 0.0
+    """CRPO rectification='projected': a protected cost J_i below its limit may rise by this share of d_i - J_i to first
+    order (the step solves CPO's linearised problem with those constraints); 0 = may not rise (the cone projection)."""
+    cost_step_correction: Optional[float] = None
+    """CRPO: a cost step on J_i is shortened so that J_i falls by at most this multiple of its excess J_i - d_i to first
+    order (a proportional correction; units as CPO's 'episode'); unset = the whole trust region (Algorithm 1)."""
     projection_min_kept: float = 0.0
     """CRPO rectification='projected': a step whose projected direction keeps less than this share of the
     natural direction's Fisher length drops its protections and takes the plain step; 0 = always projected."""
@@ -279,6 +285,11 @@ class TrainConfig:
                f"one of {', '.join(CRPO_ESTIMATES)}", self.crpo_estimate)
         _check(self.projection_band is None or (math.isfinite(self.projection_band) and self.projection_band >= 0),
                "projection_band", "a non-negative number or unset", self.projection_band)
+        _check(math.isfinite(self.projection_slack) and self.projection_slack >= 0, "projection_slack",
+               "a non-negative number", self.projection_slack)
+        _check(self.cost_step_correction is None or (math.isfinite(self.cost_step_correction)
+                                                      and self.cost_step_correction > 0),
+               "cost_step_correction", "a positive number or unset", self.cost_step_correction)
         _check(0.0 <= self.projection_min_kept <= 1.0, "projection_min_kept", "a number in [0, 1]",
                self.projection_min_kept)
         _check(self.rectification in RECTIFICATIONS, "rectification",

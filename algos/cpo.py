@@ -51,14 +51,16 @@ from __future__ import annotations
 
 import itertools
 import math
-from typing import Callable, NamedTuple, Optional
+from typing import TYPE_CHECKING, Callable, NamedTuple, Optional
 
 import numpy as np
 import torch
 
 from algos.networks import Policy, flat_parameters, set_flat_parameters
-from algos.trpo import PolicyBatch
 from algos.trust_region import conjugate_gradient, fisher_vector_product, flat_grad
+
+if TYPE_CHECKING:  # algos.trpo imports solve_cpo_step (CRPO's projection_slack)
+    from algos.trpo import PolicyBatch
 
 HessianVectorProduct = Callable[[np.ndarray], np.ndarray]
 

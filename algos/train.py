@@ -266,7 +266,8 @@ def build_state(config: TrainConfig, venv) -> TrainingState:
     if config.algo == "crpo":
         weighting: WeightingRule = CRPOWeighting(venv.cost_names, limits, config.eta,
                                                  config.crpo_rule, config.rectification,
-                                                 config.projection_min_kept, config.projection_band)
+                                                 config.projection_min_kept, config.projection_band,
+                                                 config.projection_slack, config.cost_step_correction)
     elif config.algo == "pdo" and config.dual_optimizer == "sgd":
         weighting = PDOWeighting(venv.cost_names, limits, float(config.dual_lr))
     elif config.algo == "trpo-pid":
@@ -318,6 +319,21 @@ def advantages_and_targets(config: TrainConfig, critics: CriticEnsemble,
     lambdas = np.array([config.gae_lambda] + [config.resolved_cost_gae_lambda] * (num_signals - 1))
     return compute_gae(rollout.signals, values[:-1], next_values, rollout.terminations,
                        rollout.dones, gammas, lambdas)
+
+
+def cost_surrogate_units(advantages: np.ndarray, episodes: int, standardized: bool) -> np.ndarray:
+    """(p,) how much J_i (the mean undiscounted cost per finished episode) changes, to first order, per
+    unit change of cost i's surrogate mean_j [ratio_j A_ij] on the batch's ``advantages`` (B, 1 + p).
+
+    An episode's cost is the sum of its steps' costs, so the per-sample surrogate times the samples per
+    finished episode is the episode cost's (CPO's ``cpo_cost_units="episode"``); a standardised column
+    A / std(A) (its centring has zero expected gradient) adds its std.
+    """
+    scale = np.full(advantages.shape[1] - 1, advantages.shape[0] / max(episodes, 1), dtype=np.float64)
+    if standardized:
+        std = advantages[:, 1:].std(0)
+        scale *= np.where(std > 1e-8, std, 1.0)
+    return scale
 
 
 def run_iteration(config: TrainConfig, state: TrainingState, venv, iteration: int,
@@ -378,7 +394,9 @@ def _learn(config: TrainConfig, state: TrainingState, venv, iteration: int, roll
 
     flat_advantages = advantages.reshape(-1, num_signals)
     episode_units = config.algo == "cpo" and config.cpo_cost_units == "episode"
-    columns = slice(None) if config.standardize_cost_advantages and not episode_units else slice(0, 1)
+    standardized_costs = config.standardize_cost_advantages and not episode_units
+    columns = slice(None) if standardized_costs else slice(0, 1)
+    cost_units = cost_surrogate_units(flat_advantages, len(episodes.returns), standardized_costs)
     flat_advantages = standardize(flat_advantages, columns)
     actions = torch.from_numpy(rollout.actions.reshape(observations.shape[0], *rollout.actions.shape[2:]))
     batch = PolicyBatch(observations, actions, torch.from_numpy(flat_advantages.astype(np.float32)))
@@ -401,7 +419,7 @@ def _learn(config: TrainConfig, state: TrainingState, venv, iteration: int, roll
     else:
         info = trpo_step(state.policy, batch, target, config.max_kl, config.cg_iterations,
                          config.cg_damping, config.line_search_steps, config.line_search_backtrack,
-                         config.fvp_subsample)
+                         config.fvp_subsample, cost_units)
     _require_finite(number, "the policy surrogate loss", info.surrogate)
     _require_finite(number, "the policy parameters",
                     torch.cat([p.reshape(-1) for p in state.policy.parameters()]))

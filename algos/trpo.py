@@ -15,6 +15,7 @@ from typing import NamedTuple, Optional, Protocol
 import numpy as np
 import torch
 
+from algos.cpo import solve_cpo_step
 from algos.networks import CriticEnsemble, EnsembleRegression, Policy, flat_parameters, set_flat_parameters
 from algos.trust_region import MatVec, backtracking_line_search, conjugate_gradient, fisher_vector_product, flat_grad
 
@@ -40,6 +41,13 @@ class StepTarget(NamedTuple):
     min_kept: float = 0.0
     """When the projected direction d keeps less than this share of x's Fisher length,
     sqrt(d.Fd / x.Fx), the step takes x unprojected (CRPO projection_min_kept)."""
+    cost_slack: tuple[float, ...] = ()
+    """How far (>= 0, in the units of J_i) each of ``preserve_costs`` may rise to first order; empty = 0
+    each, the cone. With a positive slack the step is CPO's linearised problem instead of the
+    projection (CRPO projection_slack; :func:`trpo_step`)."""
+    correction: Optional[tuple[int, float]] = None
+    """(i, m): the step is shortened so that J_i falls by at most m to first order (units of J_i, via
+    ``trpo_step``'s ``cost_units``), CRPO cost_step_correction; None = the whole trust region."""
     keep_as_output: bool = False
     """The policy before this step becomes the algorithm's output policy (CRPO's w_out)."""
 
@@ -142,9 +150,33 @@ def project_onto_cone(direction: torch.Tensor, gradients: list[torch.Tensor], fv
     return direction, True
 
 
+def slack_step(gradient: torch.Tensor, protected_gradients: list[torch.Tensor], allowances: list[float],
+               fvp: MatVec, max_kl: float, cg_iterations: int) -> tuple[torch.Tensor, bool]:
+    """The step of CPO's linearised problem with the protections as its constraints.
+
+    maximise g . x  subject to  h_k . x >= -allowance_k  and  0.5 x^T F x <= max_kl
+
+    (:func:`algos.cpo.solve_cpo_step` with B = -h, c = -allowance <= 0, so x = 0 is feasible and no
+    recovery arises). With every allowance 0 this is the cone projection of :func:`project_onto_cone`
+    scaled to the trust region; a positive allowance lets the step use that much of the protected
+    signal's room. Returns the step (on the trust region's boundary unless g is flat there) and
+    whether a constraint binds.
+    """
+    dtype = gradient.dtype
+
+    def hvp(v: np.ndarray) -> np.ndarray:
+        return fvp(torch.from_numpy(v).to(dtype)).double().numpy()
+
+    rows = -torch.stack(protected_gradients).double().numpy()
+    solution = solve_cpo_step(gradient.double().numpy(), rows, -np.asarray(allowances, dtype=np.float64),
+                              hvp, max_kl, cg_iterations)
+    return torch.from_numpy(solution.step).to(dtype), solution.case != "unconstrained"
+
+
 def trpo_step(policy: Policy, batch: PolicyBatch, target: StepTarget, max_kl: float,
               cg_iterations: int, cg_damping: float, line_search_steps: int,
-              line_search_backtrack: float, fvp_subsample: int = 1) -> StepInfo:
+              line_search_backtrack: float, fvp_subsample: int = 1,
+              cost_units: Optional[np.ndarray] = None) -> StepInfo:
     """One trust-region step of ``policy`` towards the advantage ``batch.advantages @ target.weights``.
 
     maximise   L(w) = mean_j [pi_w(a_j|s_j) / pi_old(a_j|s_j) * A_j]
@@ -157,6 +189,11 @@ def trpo_step(policy: Policy, batch: PolicyBatch, target: StepTarget, max_kl: fl
     in the same (damped) Fisher metric, onto the directions that do not lower the reward / raise those
     costs to first order (:func:`project_onto_cone`); the projected direction d still ascends the
     target (g . d = d^T F d >= 0) and is scaled to the trust region like any other.
+
+    With a positive ``target.cost_slack`` the protections become CPO's linearised constraints instead
+    (:func:`slack_step`): a protected cost may rise by its slack to first order, the reward still not
+    fall. ``cost_units`` (p,) then converts: cost i's surrogate changes by 1 when J_i changes by
+    ``cost_units[i]`` (the training loop's :func:`cost_surrogate_units`).
     """
     params = [p for p in policy.parameters()]
     obs, actions = batch.observations, batch.actions
@@ -171,7 +208,7 @@ def trpo_step(policy: Policy, batch: PolicyBatch, target: StepTarget, max_kl: fl
 
     surrogate = surrogate_of(log_prob, advantages)
     protected = target.preserve_reward or bool(target.preserve_costs)
-    gradient = flat_grad(surrogate, params, retain_graph=protected)
+    gradient = flat_grad(surrogate, params, retain_graph=protected or target.correction is not None)
     fvp_obs, fvp_old_params = obs[::fvp_subsample], old_params[::fvp_subsample]
     fvp = fisher_vector_product(lambda: policy.kl(fvp_obs, fvp_old_params), params, cg_damping)
     direction = conjugate_gradient(fvp, gradient, cg_iterations)  # x = F^-1 g
@@ -183,13 +220,23 @@ def trpo_step(policy: Policy, batch: PolicyBatch, target: StepTarget, max_kl: fl
         signals = ([(0, 1.0)] if target.preserve_reward else []) + [(1 + i, -1.0) for i in target.preserve_costs]
         protected_gradients = [flat_grad(surrogate_of(log_prob, sign * batch.advantages[:, k]), params,
                                          retain_graph=True) for k, sign in signals]
-        kept_direction, projected = project_onto_cone(direction, protected_gradients, fvp, cg_iterations)
-        if projected and target.min_kept > 0.0:
-            d_fd, plain_fx = float(kept_direction @ fvp(kept_direction)), float(direction @ fvp(direction))
-            projected = math.sqrt(max(d_fd, 0.0) / max(plain_fx, 1e-300)) >= target.min_kept
-            x_fx = d_fd if projected else plain_fx
-        if projected:
-            direction = kept_direction
+        if any(slack > 0 for slack in target.cost_slack):
+            if cost_units is None:
+                raise ValueError("trpo_step: a target with cost_slack needs cost_units")
+            # h_k . x >= -allowance_k, in surrogate units: 0 for the reward, slack_i / units_i for cost i.
+            allowances = [0.0] * target.preserve_reward + [
+                slack / float(cost_units[i]) for i, slack in zip(target.preserve_costs, target.cost_slack)]
+            step, projected = slack_step(gradient, protected_gradients, allowances, fvp, max_kl, cg_iterations)
+            # The solver's step is the trust region's already (scale 1 below); a zero step is no step.
+            direction, x_fx = step, (2.0 * max_kl if bool(step.abs().max() > 0) else 0.0)
+        else:
+            kept_direction, projected = project_onto_cone(direction, protected_gradients, fvp, cg_iterations)
+            if projected and target.min_kept > 0.0:
+                d_fd, plain_fx = float(kept_direction @ fvp(kept_direction)), float(direction @ fvp(direction))
+                projected = math.sqrt(max(d_fd, 0.0) / max(plain_fx, 1e-300)) >= target.min_kept
+                x_fx = d_fd if projected else plain_fx
+            if projected:
+                direction = kept_direction
 
     surrogate_before = float(surrogate.detach())
     if x_fx is None:
@@ -197,6 +244,15 @@ def trpo_step(policy: Policy, batch: PolicyBatch, target: StepTarget, max_kl: fl
     if not (math.isfinite(x_fx) and x_fx > 0):
         return StepInfo(surrogate_before, 0.0, 0.0, 0.0, projected)
     full_step = math.sqrt(2.0 * max_kl / x_fx) * direction  # step size sqrt(2 delta / x^T F x)
+    if target.correction is not None:
+        if cost_units is None:
+            raise ValueError("trpo_step: a target with a correction needs cost_units")
+        cost, most = target.correction
+        # J_cost's first-order fall along the step: its surrogate's (that of -A_cost) rise, in J units.
+        fall = float(cost_units[cost]) * float(flat_grad(surrogate_of(log_prob, -batch.advantages[:, 1 + cost]),
+                                                         params, retain_graph=True) @ full_step)
+        if fall > most:
+            full_step = (max(most, 0.0) / fall) * full_step
 
     old_flat = flat_parameters(policy)
 

@@ -192,6 +192,8 @@ def _cli(capsys, *argv):
     (["--algo", "crpo", "--env", "SafeCartPole-v0", "--set", "eta=big"], "bad value for eta"),
     (["--algo", "crpo", "--env", "SafeCartPole-v0", "--set", "crpo_rule=best"], "crpo_rule must be one of"),
     (["--algo", "crpo", "--env", "SafeCartPole-v0", "--set", "projection_band=-1"], "projection_band must be"),
+    (["--algo", "crpo", "--env", "SafeCartPole-v0", "--set", "projection_slack=-0.5"], "projection_slack must be"),
+    (["--algo", "crpo", "--env", "SafeCartPole-v0", "--set", "cost_step_correction=0"], "cost_step_correction must be"),
     (["--algo", "crpo", "--env", "SafeAcrobot-v0", "--steps-per-iteration", "400"], "episode limit of 500"),
     (["--algo", "crpo", "--env", "SafeCartPole-v0", "--rerun", "spawn"], "save:PATH.rrd"),
 ])
@@ -321,3 +323,19 @@ def test_pdo_with_adam_multipliers_is_omnisafes_lagrange_and_sgd_the_papers_dual
             assert float(row[f"cost_{name}"]) > 0 and float(row[f"lambda_{name}"]) == pytest.approx(expected)
     with pytest.raises(ConfigError, match="dual_optimizer must be one of sgd, adam"):
         small_config(algo="pdo", dual_optimizer="rmsprop").validate()
+
+
+def test_cost_surrogate_units_convert_a_standardised_surrogate_change_to_episode_cost():
+    """Reweighting the batch's samples by ratios r (mean 1) changes the total cost per finished episode,
+    sum_j (r_j - 1) A_ij / episodes; the standardised surrogate's change times the units is that number."""
+    rng = np.random.default_rng(0)
+    advantages = np.column_stack([rng.normal(size=400), 3.0 * rng.normal(size=400) + 1.0, rng.exponential(size=400)])
+    ratios = rng.uniform(0.9, 1.1, size=400)
+    ratios /= ratios.mean()
+    episodes = 7
+    units = train_module.cost_surrogate_units(advantages, episodes, standardized=True)
+    standardized = train_module.standardize(advantages)
+    predicted = units * ((ratios - 1)[:, None] * standardized[:, 1:]).mean(0)
+    np.testing.assert_allclose(predicted, ((ratios - 1)[:, None] * advantages[:, 1:]).sum(0) / episodes, rtol=1e-10)
+    raw = train_module.cost_surrogate_units(advantages, episodes, standardized=False)
+    np.testing.assert_allclose(raw, [400 / 7, 400 / 7])

@@ -290,3 +290,74 @@ def test_projection_min_kept_takes_the_plain_step_when_the_projection_keeps_too_
                                    StepTarget(cost_step, preserve_reward=True, min_kept=kept - 0.02))
     assert info.projected
     np.testing.assert_allclose(below, _full_step(d, fisher), rtol=0, atol=2e-3 * np.abs(below).max())
+
+
+def _slack_step_taken(policy, batch, target, cost_units):
+    before = flat_parameters(policy).double().numpy()
+    n = before.size
+    info = trpo_step(policy, batch, target, PROJECTION_KL, cg_iterations=3 * n, cg_damping=PROJECTION_DAMPING,
+                     line_search_steps=10, line_search_backtrack=0.8, cost_units=cost_units)
+    return flat_parameters(policy).double().numpy() - before, info
+
+
+def test_cost_slack_lets_a_protected_cost_rise_by_its_allowance_as_slsqp_finds():
+    """``cost_slack``: the cost-1 step keeps the reward and lets cost 2 rise by at most s / units to first order;
+    the step is argmax -g_c1 . x s.t. g_r . x >= 0, g_c2 . x <= s / units, 0.5 x^T F x <= delta, solved by SLSQP."""
+    from scipy.optimize import minimize
+
+    policy, batch, fisher, (g_r, g_c1, g_c2) = _projection_problem()
+    cost_step = np.array([0.0, -1.0, 0.0])
+    cone, _ = _trpo_step_taken(copy.deepcopy(policy), batch, StepTarget(cost_step, preserve_reward=True,
+                                                                        preserve_costs=(1,)))
+    reward_only, _ = _trpo_step_taken(copy.deepcopy(policy), batch, StepTarget(cost_step, preserve_reward=True))
+    rise = g_c2 @ reward_only
+    assert rise > 0 and abs(g_c2 @ cone) < 1e-3 * rise  # the cone keeps cost 2; protecting the reward alone does not
+    units = np.array([1.0, 4.0])
+    slack = 0.5 * rise * units[1]  # half of the rise the reward-only step would take: the constraint binds
+    step, info = _slack_step_taken(copy.deepcopy(policy), batch,
+                                   StepTarget(cost_step, preserve_reward=True, preserve_costs=(1,),
+                                              cost_slack=(slack,)), units)
+    radius = math.sqrt(2 * PROJECTION_KL)  # x = radius y, y^T F y <= 1
+    rows = np.stack([g_r, -g_c2])
+    bounds = np.array([0.0, -0.5 * rise / radius])
+    solution = minimize(lambda y: g_c1 @ y, cone / radius, jac=lambda y: g_c1, method="SLSQP",
+                        constraints=[{"type": "ineq", "fun": lambda y: rows @ y - bounds, "jac": lambda y: rows},
+                                     {"type": "ineq", "fun": lambda y: 1 - y @ fisher @ y,
+                                      "jac": lambda y: -2 * fisher @ y}],
+                        options={"ftol": 1e-15, "maxiter": 1000})
+    assert solution.success
+    expected = radius * solution.x
+    assert info.projected and info.step_fraction == 1.0
+    np.testing.assert_allclose(step, expected, rtol=0, atol=2e-3 * np.abs(step).max())
+    np.testing.assert_allclose(g_c2 @ step, 0.5 * rise, rtol=2e-3)  # uses exactly its allowance
+    assert -g_c1 @ step > -g_c1 @ cone  # and lowers cost 1 further than the cone's step
+
+
+def test_zero_cost_slack_is_the_cone_projection():
+    """A zero slack is the cone (the projection path); a tiny positive one, solved as CPO's problem, gives the
+    same step: the two paths agree where they meet."""
+    policy, batch, _, _ = _projection_problem()
+    target = StepTarget(np.array([0.0, -1.0, 0.0]), preserve_reward=True, preserve_costs=(1,))
+    cone, _ = _trpo_step_taken(copy.deepcopy(policy), batch, target)
+    zero, _ = _slack_step_taken(copy.deepcopy(policy), batch, target._replace(cost_slack=(0.0,)), np.ones(2))
+    assert np.array_equal(zero, cone)
+    tiny, info = _slack_step_taken(copy.deepcopy(policy), batch, target._replace(cost_slack=(1e-12,)), np.ones(2))
+    assert info.projected
+    np.testing.assert_allclose(tiny, cone, rtol=0, atol=2e-3 * np.abs(cone).max())
+
+
+def test_correction_shortens_a_cost_step_to_its_first_order_fall():
+    """``correction`` (i, m): the cost-1 step is the same direction shortened until J_1's first-order fall,
+    units_1 x (-g_c1) . x, is m; a step that falls less than m anyway is left whole, bit for bit."""
+    policy, batch, _, (_, g_c1, _) = _projection_problem()
+    target = StepTarget(np.array([0.0, -1.0, 0.0]), preserve_reward=True)
+    units = np.array([3.0, 1.0])
+    whole, _ = _trpo_step_taken(copy.deepcopy(policy), batch, target)
+    fall = units[0] * (-g_c1 @ whole)
+    assert fall > 0
+    short, info = _slack_step_taken(copy.deepcopy(policy), batch, target._replace(correction=(0, 0.25 * fall)), units)
+    assert info.step_fraction == 1.0
+    np.testing.assert_allclose(short, 0.25 * whole, rtol=0, atol=1e-3 * np.abs(whole).max())
+    np.testing.assert_allclose(units[0] * (-g_c1 @ short), 0.25 * fall, rtol=2e-3)
+    kept, _ = _slack_step_taken(copy.deepcopy(policy), batch, target._replace(correction=(0, 2 * fall)), units)
+    assert np.array_equal(kept, whole)

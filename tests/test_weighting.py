@@ -88,6 +88,26 @@ def test_crpo_projection_band_sets_which_costs_are_protected():
     assert unset.target(np.array([29.0, 9.0]), rng()).preserve_costs == ()
 
 
+def test_crpo_projection_slack_gives_each_protected_cost_its_room_below_the_limit():
+    """projection_slack s: each protected cost may rise by s (d_i - J_i), 0 at or above its limit; unset, no slack
+    (the cone)."""
+    slack = CRPOWeighting(("zone", "angle"), LIMITS, 0.5, "max", "projected", band=10.0, slack=0.5)
+    reward = slack.target(np.array([25.0, 4.0]), rng())
+    assert reward.preserve_costs == (0, 1) and reward.cost_slack == (2.5, 3.0)
+    zone = slack.target(np.array([31.0, 10.2]), rng())  # the angle above its limit: no room
+    assert zone.label == "zone" and zone.preserve_costs == (1,) and zone.cost_slack == (0.0,)
+    cone = CRPOWeighting(("zone", "angle"), LIMITS, 0.5, "max", "projected", band=10.0)
+    assert cone.target(np.array([25.0, 4.0]), rng()).cost_slack == ()
+
+
+def test_crpo_cost_step_correction_asks_for_a_multiple_of_the_excess():
+    """cost_step_correction k: a cost step on J_i may lower it by k (J_i - d_i); a reward step has no correction."""
+    weighting = CRPOWeighting(("zone", "angle"), LIMITS, 0.5, "max", "projected", correction=2.0)
+    zone = weighting.target(np.array([31.5, 4.0]), rng())
+    assert zone.label == "zone" and zone.correction == (0, 3.0)
+    assert weighting.target(np.array([29.0, 4.0]), rng()).correction is None
+
+
 def test_crpo_output_policy_is_uniform_over_n0():
     """Reservoir sampling: over many runs of 8 reward steps, each is kept as w_out about 1/8 of the time."""
     counts = np.zeros(8)
