@@ -114,9 +114,13 @@ class _StopAfter:
             raise KeyboardInterrupt
 
 
-@pytest.mark.parametrize("algo", ["crpo", "pdo", "cpo", "ppo-lag", "trpo-pid"])
+SLACK_AND_CORRECTION = {"projection_band": 1000.0, "projection_slack": 1.0, "cost_step_correction": 2.0}
+
+
+@pytest.mark.parametrize("algo", ["crpo", "crpo-slack", "pdo", "cpo", "ppo-lag", "trpo-pid"])
 def test_resumed_run_ends_with_the_metrics_of_an_uninterrupted_run(tmp_path, algo):
-    extra = {"ppo_epochs": 3} if algo == "ppo-lag" else {}
+    extra = {"ppo_epochs": 3} if algo == "ppo-lag" else SLACK_AND_CORRECTION if algo == "crpo-slack" else {}
+    algo = algo.removesuffix("-slack")
     config = small_config(algo=algo, iterations=5, rectification="projected", **extra)
     train(config, tmp_path / "full", progress=False)
     with pytest.raises(KeyboardInterrupt):
