@@ -341,7 +341,8 @@ class TrainConfig:
         hints = typing.get_type_hints(cls)
         unknown = sorted(set(data) - set(hints))
         if unknown:
-            raise ConfigError(f"config has unknown keys {unknown}; valid keys: {', '.join(field_names(cls))}")
+            raise ConfigError(f"config has unknown keys {unknown}: written by another version of safe_suite, "
+                              f"whose settings this one does not have")
         values = {k: _from_json(k, v, hints[k]) for k, v in data.items()}
         return cls(**values)
 

@@ -90,6 +90,21 @@ def test_bench_with_other_settings_stops_naming_the_run_and_keys_then_overwrite_
     assert (run / "metrics.csv").read_bytes() != before
 
 
+def test_a_run_folder_from_another_version_is_refused_naming_its_unknown_key(tmp_path, capsys):
+    """A config.json with a setting this version lacks (a folder trained by a newer checkout): one short line that
+    names the key, not the whole list of valid keys once per folder."""
+    out = tmp_path / "bench"
+    base = ["bench", "--algos", "trpo", "--iterations", "1", "--out", str(out), *TINY_BENCH, "--seeds", "2"]
+    assert cli(capsys, *base)[0] == 0
+    for seed in (0, 1):
+        path = out / "SafeCartPole-v0" / "trpo" / f"seed_{seed}" / "config.json"
+        path.write_text(json.dumps({**json.loads(path.read_text()), "newer_setting": 1.0}))
+    status, _, err = cli(capsys, *base)
+    assert status == 2 and one_line(err), err
+    assert err.count("newer_setting") == 2 and "another version" in err and "valid keys" not in err
+    assert len(err) < 800, err
+
+
 def test_raising_iterations_extends_a_finished_run_and_the_manifest_says_so(tmp_path, capsys):
     out = tmp_path / "bench"
     base = ["bench", "--algos", "trpo", "--out", str(out), *TINY_BENCH, "--seeds", "1"]
