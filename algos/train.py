@@ -396,7 +396,9 @@ def _learn(config: TrainConfig, state: TrainingState, venv, iteration: int, roll
     episode_units = config.algo == "cpo" and config.cpo_cost_units == "episode"
     standardized_costs = config.standardize_cost_advantages and not episode_units
     columns = slice(None) if standardized_costs else slice(0, 1)
-    cost_units = cost_surrogate_units(flat_advantages, len(episodes.returns), standardized_costs)
+    # J_i per unit of cost i's surrogate, for a step that budgets J_i (CRPO projection_slack, cost_step_correction).
+    budgets = bool(target.cost_slack) or target.correction is not None
+    cost_units = cost_surrogate_units(flat_advantages, len(episodes.returns), standardized_costs) if budgets else None
     flat_advantages = standardize(flat_advantages, columns)
     actions = torch.from_numpy(rollout.actions.reshape(observations.shape[0], *rollout.actions.shape[2:]))
     batch = PolicyBatch(observations, actions, torch.from_numpy(flat_advantages.astype(np.float32)))

@@ -211,25 +211,25 @@ def trpo_step(policy: Policy, batch: PolicyBatch, target: StepTarget, max_kl: fl
     gradient = flat_grad(surrogate, params, retain_graph=protected or target.correction is not None)
     fvp_obs, fvp_old_params = obs[::fvp_subsample], old_params[::fvp_subsample]
     fvp = fisher_vector_product(lambda: policy.kl(fvp_obs, fvp_old_params), params, cg_damping)
-    direction = conjugate_gradient(fvp, gradient, cg_iterations)  # x = F^-1 g
+    # The gradients of the signals this step must not worsen: +A_0 for the reward, -A_i for cost i.
+    signals = ([(0, 1.0)] if target.preserve_reward else []) + [(1 + i, -1.0) for i in target.preserve_costs]
+    protected_gradients = [flat_grad(surrogate_of(log_prob, sign * batch.advantages[:, k]), params,
+                                     retain_graph=True) for k, sign in signals]
 
     projected = False
     x_fx: Optional[float] = None  # x^T F x of the step's direction, when the projection check computed it
-    if protected:
-        # The gradients of the signals this step must not worsen: +A_0 for the reward, -A_i for cost i.
-        signals = ([(0, 1.0)] if target.preserve_reward else []) + [(1 + i, -1.0) for i in target.preserve_costs]
-        protected_gradients = [flat_grad(surrogate_of(log_prob, sign * batch.advantages[:, k]), params,
-                                         retain_graph=True) for k, sign in signals]
-        if any(slack > 0 for slack in target.cost_slack):
-            if cost_units is None:
-                raise ValueError("trpo_step: a target with cost_slack needs cost_units")
-            # h_k . x >= -allowance_k, in surrogate units: 0 for the reward, slack_i / units_i for cost i.
-            allowances = [0.0] * target.preserve_reward + [
-                slack / float(cost_units[i]) for i, slack in zip(target.preserve_costs, target.cost_slack)]
-            step, projected = slack_step(gradient, protected_gradients, allowances, fvp, max_kl, cg_iterations)
-            # The solver's step is the trust region's already (scale 1 below); a zero step is no step.
-            direction, x_fx = step, (2.0 * max_kl if bool(step.abs().max() > 0) else 0.0)
-        else:
+    if protected and any(slack > 0 for slack in target.cost_slack):
+        if cost_units is None:
+            raise ValueError("trpo_step: a target with cost_slack needs cost_units")
+        # h_k . x >= -allowance_k, in surrogate units: 0 for the reward, slack_i / units_i for cost i.
+        allowances = [0.0] * target.preserve_reward + [
+            slack / float(cost_units[i]) for i, slack in zip(target.preserve_costs, target.cost_slack)]
+        step, projected = slack_step(gradient, protected_gradients, allowances, fvp, max_kl, cg_iterations)
+        # The solver's step is the trust region's already (scale 1 below); a zero step is no step.
+        direction, x_fx = step, (2.0 * max_kl if bool(step.abs().max() > 0) else 0.0)
+    else:
+        direction = conjugate_gradient(fvp, gradient, cg_iterations)  # x = F^-1 g
+        if protected:
             kept_direction, projected = project_onto_cone(direction, protected_gradients, fvp, cg_iterations)
             if projected and target.min_kept > 0.0:
                 d_fd, plain_fx = float(kept_direction @ fvp(kept_direction)), float(direction @ fvp(direction))
