@@ -46,8 +46,9 @@ class StepTarget(NamedTuple):
     each, the cone. With a positive slack the step is CPO's linearised problem instead of the
     projection (CRPO projection_slack; :func:`trpo_step`)."""
     correction: Optional[tuple[int, float]] = None
-    """(i, m): the step is shortened so that J_i falls by at most m to first order (units of J_i, via
-    ``trpo_step``'s ``cost_units``), CRPO cost_step_correction; None = the whole trust region."""
+    """(i, m), for a step that descends cost i (weights -e_i): the step is shortened so that J_i falls by
+    at most m to first order (units of J_i, via ``trpo_step``'s ``cost_units``), CRPO
+    cost_step_correction; None = the whole trust region."""
     keep_as_output: bool = False
     """The policy before this step becomes the algorithm's output policy (CRPO's w_out)."""
 
@@ -208,7 +209,7 @@ def trpo_step(policy: Policy, batch: PolicyBatch, target: StepTarget, max_kl: fl
 
     surrogate = surrogate_of(log_prob, advantages)
     protected = target.preserve_reward or bool(target.preserve_costs)
-    gradient = flat_grad(surrogate, params, retain_graph=protected or target.correction is not None)
+    gradient = flat_grad(surrogate, params, retain_graph=protected)
     fvp_obs, fvp_old_params = obs[::fvp_subsample], old_params[::fvp_subsample]
     fvp = fisher_vector_product(lambda: policy.kl(fvp_obs, fvp_old_params), params, cg_damping)
     # The gradients of the signals this step must not worsen: +A_0 for the reward, -A_i for cost i.
@@ -248,9 +249,11 @@ def trpo_step(policy: Policy, batch: PolicyBatch, target: StepTarget, max_kl: fl
         if cost_units is None:
             raise ValueError("trpo_step: a target with a correction needs cost_units")
         cost, most = target.correction
-        # J_cost's first-order fall along the step: its surrogate's (that of -A_cost) rise, in J units.
-        fall = float(cost_units[cost]) * float(flat_grad(surrogate_of(log_prob, -batch.advantages[:, 1 + cost]),
-                                                         params, retain_graph=True) @ full_step)
+        if not np.array_equal(target.weights, -np.eye(len(target.weights))[1 + cost]):
+            raise ValueError(f"trpo_step: a correction of cost {cost} needs a step that descends it alone, "
+                             f"weights -e_{cost + 1}; got {target.weights}")
+        # J_cost's first-order fall along the step: the rise of the step's own surrogate (of -A_cost), in J units.
+        fall = float(cost_units[cost]) * float(gradient @ full_step)
         if fall > most:
             full_step = (max(most, 0.0) / fall) * full_step
 
