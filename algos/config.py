@@ -1,9 +1,13 @@
-"""Typed run configuration for the TRPO / CRPO / PDO trainers, and the shared ``--set key=value`` parser.
+"""Typed run configuration of the trainers, and the shared ``--set key=value`` parser.
 
-One flat dataclass, :class:`TrainConfig`, holds every setting of a training run; its field names are
-the keys of ``--set`` (``--set eta=2``, ``--set dual_lr=0.001``) and of ``config.json`` in a run
-folder. Each field has a docstring (the string under it), which ``--help`` and the error for an
-unknown key show.
+:class:`TrainConfig` holds every setting of a training run: the settings every algorithm shares
+(the run, the networks, GAE, the critics, the trust region, the machine) as its own fields, and
+each algorithm's settings in a group of their own (``config.crpo``, ``config.crpo_variant``,
+``config.pdo``, ``config.cpo``, ``config.ppo``, ``config.lagrange``, ``config.pid``). Every setting
+has one flat name, unique across groups, which is its key in ``--set`` (``--set eta=2``,
+``--set dual_lr=0.001``) and in ``config.json`` (a flat object, as in every earlier version, so
+old run folders load); ``TrainConfig(eta=2)`` and ``config.eta`` use the same names. Each field has
+a docstring (the string under it), which ``--help`` and the error for an unknown key show.
 
 ``apply_overrides(config, ["key=value", ...])`` is the one place that turns ``--set`` strings into
 typed values; ``safe-suite train`` and ``safe-suite bench`` both use it.
@@ -13,11 +17,12 @@ from __future__ import annotations
 
 import ast
 import dataclasses
+import difflib
 import inspect
 import math
 import types
 import typing
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Optional, Sequence
 
 ALGORITHMS = ("crpo", "pdo", "trpo", "cpo", "ppo-lag", "trpo-pid")
@@ -79,6 +84,45 @@ TASK_DEFAULTS: tuple[TaskDefaults, ...] = (
 )
 
 
+@dataclass(frozen=True)
+class Preset:
+    """A named set of settings (``--preset NAME`` on ``train`` and ``bench``): what the docs found works,
+    so that a user gets it without reading the research pages. Applied after the task's defaults row
+    and before ``--set``; the run's config.json records the values, not the name."""
+
+    name: str
+    algos: tuple[str, ...]
+    """The algorithms it is for (another one with this preset is a ConfigError)."""
+    settings: dict[str, Any]
+    summary: str
+    """One line for ``--help``: what it is and where it was measured."""
+
+
+PRESETS: tuple[Preset, ...] = (
+    Preset("crpo-projected", ("crpo",),
+           {"rectification": "projected", "projection_band": 10.0, "critic_epochs": 10},
+           "projected CRPO with its recommended band and critic fit (docs/crpo_projected.md, 'The critic fit')"),
+)
+
+
+def preset_assignments(name: str, algos: Sequence[str]) -> list[str]:
+    """The ``--set`` strings of preset ``name`` for runs of ``algos``; ConfigError for an unknown name or algo."""
+    for preset in PRESETS:
+        if preset.name == name:
+            others = [a for a in algos if a not in preset.algos]
+            if others:
+                raise ConfigError(f"--preset {name} is for {', '.join(preset.algos)}, not {', '.join(others)}")
+            return [f"{k}={','.join(map(str, v)) if isinstance(v, tuple) else v}" for k, v in preset.settings.items()]
+    raise ConfigError(f"unknown --preset {name!r}{_suggestion(name, [p.name for p in PRESETS])}; "
+                      f"expected one of {', '.join(p.name for p in PRESETS)}")
+
+
+def presets_help() -> str:
+    """The presets for ``--help``: one line each."""
+    return "\n".join(f"  {p.name} (--algo {', '.join(p.algos)}): "
+                     + ", ".join(f"{k}={v}" for k, v in p.settings.items()) + f"; {p.summary}" for p in PRESETS)
+
+
 def task_defaults(env_id: str) -> Optional[TaskDefaults]:
     """The defaults row of ``env_id``'s family (a ``module:`` prefix is ignored), or None for other ids."""
     bare = env_id.split(":")[-1]
@@ -98,16 +142,137 @@ class ConfigError(ValueError):
     """A setting that cannot be used; the message says which one and what is expected."""
 
 
-@dataclass
+@dataclass(frozen=True)
+class CRPOSettings:
+    """CRPO's settings (Algorithm 1; ``algos.crpo``)."""
+
+    eta: float = 0.5
+    """CRPO tolerance: a reward step when every estimate J_i <= d_i + eta (Algorithm 1, line 5)."""
+    crpo_rule: str = "max"
+    """Which violated constraint a CRPO cost step lowers (line 9): 'max' excess, 'random' or 'first'."""
+    crpo_estimate: str = "episodes"
+    """CRPO's J_i (line 4): 'episodes' = mean cost of the batch's finished episodes; 'critic' = mean cost critic value at the
+    batch's start states."""
+
+
+@dataclass(frozen=True)
+class CRPOVariantSettings:
+    """CRPO's research variants, this suite's, not the paper's (``algos.variants.crpo_projected``)."""
+
+    rectification: str = "plain"
+    """CRPO step: 'plain' (Algorithm 1) or 'projected' (this suite's variant: a cost step may not lower the reward or
+    raise another cost above d - eta, and a reward step may not raise a cost above d - eta, to first order;
+    docs/crpo_projected.md)."""
+    projection_band: Optional[float] = None
+    """CRPO rectification='projected': the band b of the protected costs, J_i > d_i - b (the stepped cost excepted);
+    unset = eta. The choice of the step (line 5) keeps eta."""
+    projection_slack: float = 0.0
+    """CRPO rectification='projected': a protected cost J_i below its limit may rise by this share of d_i - J_i to first
+    order (the step solves CPO's linearised problem with those constraints); 0 = may not rise (the cone projection)."""
+    cost_step_correction: Optional[float] = None
+    """CRPO: a cost step on J_i is shortened so that J_i falls by at most this multiple of its excess J_i - d_i to first
+    order (a proportional correction; units as CPO's 'episode'); unset = the whole trust region (Algorithm 1)."""
+    projection_min_kept: float = 0.0
+    """CRPO rectification='projected': a step whose projected direction keeps less than this share of the
+    natural direction's Fisher length drops its protections and takes the plain step; 0 = always projected."""
+
+
+@dataclass(frozen=True)
+class PDOSettings:
+    """PDO's multiplier update (``algos.pdo``; with dual_optimizer 'adam', ``algos.lagrange``)."""
+
+    dual_lr: Optional[float] = None
+    """PDO dual step: lambda_i <- max(0, lambda_i + dual_lr (J_i - d_i)); unset = the task family's (CartPole 0.005 and
+    Acrobot 0.0005, the paper's; velocity tasks 0.05)."""
+    dual_optimizer: str = "sgd"
+    """PDO's multiplier update: 'sgd' (the dual step above, the paper's) or 'adam' (OmniSafe's Lagrange, so PDO becomes
+    its TRPOLag: one Adam step of lagrange_lr on -lambda_i (J_i - d_i) from lagrange_init, weights over 1 + sum lambda;
+    dual_lr unused)."""
+
+
+@dataclass(frozen=True)
+class CPOSettings:
+    """CPO's settings (Achiam et al. 2017; ``algos.cpo``)."""
+
+    cpo_cost_units: str = "episode"
+    """CPO's cost surrogates: 'episode' = raw cost advantages with B scaled by the batch's steps per finished episode, so
+    B x predicts the change of the undiscounted episode cost J_i, the units of c = J_i - d_i; 'omnisafe' = standardised
+    cost advantages with c = J_i - d_i as is (OmniSafe's cpo.py, which mixes the two units)."""
+
+
+@dataclass(frozen=True)
+class PPOSettings:
+    """PPO-Lag's policy step (``algos.ppo``; defaults from OmniSafe's PPOLag.yaml)."""
+
+    ppo_clip: float = 0.2
+    """PPO-Lag: clip range of the probability ratio (OmniSafe PPOLag.yaml algo_cfgs.clip)."""
+    ppo_epochs: int = 40
+    """PPO-Lag: most passes over the batch per iteration (OmniSafe update_iters)."""
+    ppo_minibatch: int = 64
+    """PPO-Lag: minibatch size of the policy's Adam steps (OmniSafe batch_size)."""
+    ppo_target_kl: Optional[float] = 0.02
+    """PPO-Lag: stop after the pass where the batch's mean KL exceeds this; none = never (OmniSafe target_kl)."""
+    ppo_lr: float = 3e-4
+    """PPO-Lag: Adam learning rate of the policy (OmniSafe model_cfgs.actor.lr)."""
+    ppo_max_grad_norm: Optional[float] = 40.0
+    """PPO-Lag: clip the policy gradient's norm per minibatch; none = off (OmniSafe max_grad_norm)."""
+
+
+@dataclass(frozen=True)
+class LagrangeSettings:
+    """The Adam-on-multipliers rule of PPO-Lag and of PDO with dual_optimizer 'adam' (``algos.lagrange``)."""
+
+    lagrange_lr: float = 0.035
+    """PPO-Lag, and PDO with dual_optimizer 'adam': Adam learning rate of the multipliers on J_i - d_i (OmniSafe
+    lagrange_cfgs.lambda_lr)."""
+    lagrange_init: float = 0.001
+    """PPO-Lag, and PDO with dual_optimizer 'adam': initial multipliers (OmniSafe lagrangian_multiplier_init)."""
+
+
+@dataclass(frozen=True)
+class PIDSettings:
+    """PID-Lagrangian's multipliers (Stooke, Achiam & Abbeel 2020, Algorithm 2; ``algos.pid``)."""
+
+    pid_kp: float = 0.1
+    """TRPO-PID: proportional gain K_P (OmniSafe TRPOPID.yaml / CPPOPID.yaml pid_kp)."""
+    pid_ki: float = 0.01
+    """TRPO-PID: integral gain K_I (OmniSafe pid_ki)."""
+    pid_kd: float = 0.01
+    """TRPO-PID: derivative gain K_D (OmniSafe pid_kd)."""
+    pid_delay: int = 10
+    """TRPO-PID: the derivative is taken over this many iterations (OmniSafe pid_d_delay)."""
+    pid_p_ema: float = 0.95
+    """TRPO-PID: EMA factor of the proportional error (OmniSafe pid_delta_p_ema_alpha)."""
+    pid_d_ema: float = 0.95
+    """TRPO-PID: EMA factor of the cost the derivative uses (OmniSafe pid_delta_d_ema_alpha)."""
+    pid_init: float = 0.001
+    """TRPO-PID: initial integral term K_I I_i (OmniSafe lagrangian_multiplier_init)."""
+
+
+SETTINGS_GROUPS: dict[str, type] = {
+    "crpo": CRPOSettings, "crpo_variant": CRPOVariantSettings, "pdo": PDOSettings, "cpo": CPOSettings,
+    "ppo": PPOSettings, "lagrange": LagrangeSettings, "pid": PIDSettings,
+}
+"""TrainConfig's group fields and their classes."""
+
+_GROUP_OF: dict[str, str] = {f.name: group for group, cls in SETTINGS_GROUPS.items() for f in dataclasses.fields(cls)}
+"""Flat setting name -> the TrainConfig field of its group."""
+
+
+@dataclass(init=False)
 class TrainConfig:
-    """Everything needed to rerun one training run (written to ``config.json``)."""
+    """Everything needed to rerun one training run (written to ``config.json``).
+
+    ``TrainConfig(algo="pdo", dual_lr=0.01)`` takes every setting by its flat name (a group's
+    settings by theirs, or a whole group: ``pdo=PDOSettings(...)``); ``config.dual_lr`` reads it.
+    """
 
     # --- the run ---------------------------------------------------------------------------------
     algo: str = "crpo"
     """Trainer: 'crpo' (Algorithm 1), 'pdo' (primal-dual), 'trpo' (reward only, costs measured), or a baseline: 'cpo'
     (Achiam et al. 2017, p >= 1 constraints), 'ppo-lag' (PPO-clip on the Lagrangian), 'trpo-pid' (PID-Lagrangian)."""
     env_id: str = "SafeCartPole-v0"
-    """Gymnasium id of the task, e.g. SafeCartPole-v0 or SafeAcrobot-v0."""
+    """Gymnasium id of the task, e.g. SafeCartPole-v0 or SafeHopperVelocity-v0 (`safe-suite envs` lists them)."""
     seed: int = 0
     """Seed of the network initialisation, the action sampling and the env resets."""
     iterations: int = 100
@@ -165,80 +330,21 @@ class TrainConfig:
     line_search_backtrack: float = 0.8
     """Backtracking line search: each try shrinks the step by this factor."""
 
-    # --- CRPO (Algorithm 1) --------------------------------------------------------------------------------
-    eta: float = 0.5
-    """CRPO tolerance: a reward step when every estimate J_i <= d_i + eta (Algorithm 1, line 5)."""
-    crpo_rule: str = "max"
-    """Which violated constraint a CRPO cost step lowers (line 9): 'max' excess, 'random' or 'first'."""
-    crpo_estimate: str = "episodes"
-    """CRPO's J_i (line 4): 'episodes' = mean cost of the batch's finished episodes; 'critic' = mean cost critic value at the
-    batch's start states."""
-    rectification: str = "plain"
-    """CRPO step: 'plain' (Algorithm 1) or 'projected' (this suite's variant: a cost step may not lower the reward or
-    raise another cost above d - eta, and a reward step may not raise a cost above d - eta, to first order;
-    docs/crpo_projected.md)."""
-    projection_band: Optional[float] = None
-    """CRPO rectification='projected': the band b of the protected costs, J_i > d_i - b (the stepped cost excepted);
-    unset = eta. The choice of the step (line 5) keeps eta."""
-    projection_slack: float = 0.0
-    """CRPO rectification='projected': a protected cost J_i below its limit may rise by this share of d_i - J_i to first
-    order (the step solves CPO's linearised problem with those constraints); 0 = may not rise (the cone projection)."""
-    cost_step_correction: Optional[float] = None
-    """CRPO: a cost step on J_i is shortened so that J_i falls by at most this multiple of its excess J_i - d_i to first
-    order (a proportional correction; units as CPO's 'episode'); unset = the whole trust region (Algorithm 1)."""
-    projection_min_kept: float = 0.0
-    """CRPO rectification='projected': a step whose projected direction keeps less than this share of the
-    natural direction's Fisher length drops its protections and takes the plain step; 0 = always projected."""
-
-    # --- PDO ---------------------------------------------------------------------------------------------
-    dual_lr: Optional[float] = None
-    """PDO dual step: lambda_i <- max(0, lambda_i + dual_lr (J_i - d_i)); unset = the task family's (CartPole 0.005 and
-    Acrobot 0.0005, the paper's; velocity tasks 0.05)."""
-    dual_optimizer: str = "sgd"
-    """PDO's multiplier update: 'sgd' (the dual step above, the paper's) or 'adam' (OmniSafe's Lagrange, so PDO becomes
-    its TRPOLag: one Adam step of lagrange_lr on -lambda_i (J_i - d_i) from lagrange_init, weights over 1 + sum lambda;
-    dual_lr unused)."""
-
-    # --- CPO (Achiam et al. 2017; algos/cpo.py) -------------------------------------------------------------
-    cpo_cost_units: str = "episode"
-    """CPO's cost surrogates: 'episode' = raw cost advantages with B scaled by the batch's steps per finished episode, so
-    B x predicts the change of the undiscounted episode cost J_i, the units of c = J_i - d_i; 'omnisafe' = standardised
-    cost advantages with c = J_i - d_i as is (OmniSafe's cpo.py, which mixes the two units)."""
-
-    # --- PPO-Lagrangian (algos/ppo.py; defaults from OmniSafe's PPOLag.yaml) ----------------------------------
-    ppo_clip: float = 0.2
-    """PPO-Lag: clip range of the probability ratio (OmniSafe PPOLag.yaml algo_cfgs.clip)."""
-    ppo_epochs: int = 40
-    """PPO-Lag: most passes over the batch per iteration (OmniSafe update_iters)."""
-    ppo_minibatch: int = 64
-    """PPO-Lag: minibatch size of the policy's Adam steps (OmniSafe batch_size)."""
-    ppo_target_kl: Optional[float] = 0.02
-    """PPO-Lag: stop after the pass where the batch's mean KL exceeds this; none = never (OmniSafe target_kl)."""
-    ppo_lr: float = 3e-4
-    """PPO-Lag: Adam learning rate of the policy (OmniSafe model_cfgs.actor.lr)."""
-    ppo_max_grad_norm: Optional[float] = 40.0
-    """PPO-Lag: clip the policy gradient's norm per minibatch; none = off (OmniSafe max_grad_norm)."""
-    lagrange_lr: float = 0.035
-    """PPO-Lag, and PDO with dual_optimizer 'adam': Adam learning rate of the multipliers on J_i - d_i (OmniSafe
-    lagrange_cfgs.lambda_lr)."""
-    lagrange_init: float = 0.001
-    """PPO-Lag, and PDO with dual_optimizer 'adam': initial multipliers (OmniSafe lagrangian_multiplier_init)."""
-
-    # --- PID-Lagrangian (Stooke, Achiam & Abbeel 2020, Algorithm 2; algos/pid.py) --------------------------
-    pid_kp: float = 0.1
-    """TRPO-PID: proportional gain K_P (OmniSafe TRPOPID.yaml / CPPOPID.yaml pid_kp)."""
-    pid_ki: float = 0.01
-    """TRPO-PID: integral gain K_I (OmniSafe pid_ki)."""
-    pid_kd: float = 0.01
-    """TRPO-PID: derivative gain K_D (OmniSafe pid_kd)."""
-    pid_delay: int = 10
-    """TRPO-PID: the derivative is taken over this many iterations (OmniSafe pid_d_delay)."""
-    pid_p_ema: float = 0.95
-    """TRPO-PID: EMA factor of the proportional error (OmniSafe pid_delta_p_ema_alpha)."""
-    pid_d_ema: float = 0.95
-    """TRPO-PID: EMA factor of the cost the derivative uses (OmniSafe pid_delta_d_ema_alpha)."""
-    pid_init: float = 0.001
-    """TRPO-PID: initial integral term K_I I_i (OmniSafe lagrangian_multiplier_init)."""
+    # --- each algorithm's settings (flat keys: eta, dual_lr, ppo_clip, ...) -------------------------------
+    crpo: CRPOSettings = field(default_factory=CRPOSettings)
+    """CRPO's settings (Algorithm 1; ``algos.crpo``)."""
+    crpo_variant: CRPOVariantSettings = field(default_factory=CRPOVariantSettings)
+    """CRPO's research variants, this suite's, not the paper's (``algos.variants.crpo_projected``)."""
+    pdo: PDOSettings = field(default_factory=PDOSettings)
+    """PDO's multiplier update (``algos.pdo``; with dual_optimizer 'adam', ``algos.lagrange``)."""
+    cpo: CPOSettings = field(default_factory=CPOSettings)
+    """CPO's settings (Achiam et al. 2017; ``algos.cpo``)."""
+    ppo: PPOSettings = field(default_factory=PPOSettings)
+    """PPO-Lag's policy step (``algos.ppo``; defaults from OmniSafe's PPOLag.yaml)."""
+    lagrange: LagrangeSettings = field(default_factory=LagrangeSettings)
+    """The Adam-on-multipliers rule of PPO-Lag and of PDO with dual_optimizer 'adam' (``algos.lagrange``)."""
+    pid: PIDSettings = field(default_factory=PIDSettings)
+    """PID-Lagrangian's multipliers (Stooke, Achiam & Abbeel 2020, Algorithm 2; ``algos.pid``)."""
 
     # --- machine -----------------------------------------------------------------------------------------
     torch_threads: int = 1
@@ -247,10 +353,38 @@ class TrainConfig:
     """MuJoCo threads of the batched vector env (results do not depend on it; 1 measured fastest, 2x faster rollouts than 2
     threads, because the batches are small and the policy runs between steps)."""
 
+    def __init__(self, **settings: Any):
+        for f in dataclasses.fields(self):
+            if f.name in settings:
+                value = settings.pop(f.name)
+            else:
+                value = f.default_factory() if f.default is dataclasses.MISSING else f.default  # type: ignore[misc]
+            object.__setattr__(self, f.name, value)
+        changes: dict[str, dict[str, Any]] = {}
+        for key, value in settings.items():
+            if key not in _GROUP_OF:
+                raise TypeError(f"TrainConfig has no setting {key!r}{_suggestion(key, flat_field_names(TrainConfig))}")
+            changes.setdefault(_GROUP_OF[key], {})[key] = value
+        for group, values in changes.items():
+            object.__setattr__(self, group, dataclasses.replace(getattr(self, group), **values))
+
+    def __getattr__(self, name: str) -> Any:
+        """A group's setting by its flat name (``config.eta`` is ``config.crpo.eta``)."""
+        group = _GROUP_OF.get(name)
+        if group is None or group not in self.__dict__:
+            raise AttributeError(f"TrainConfig has no setting {name!r}")
+        return getattr(self.__dict__[group], name)
+
+    def __setattr__(self, name: str, value: Any) -> None:
+        if name in _GROUP_OF:
+            raise AttributeError(f"{name} is in the {_GROUP_OF[name]} group: use with_settings(config, {name}=...)")
+        object.__setattr__(self, name, value)
+
     def validate(self) -> "TrainConfig":
         """Check every value that does not need the env; raise ConfigError naming the field."""
         _check(self.algo in ALGORITHMS, "algo", f"one of {', '.join(ALGORITHMS)}", self.algo)
-        _check(self.iterations >= 0, "iterations", "a non-negative integer", self.iterations)
+        _check(self.iterations >= 1, "iterations",
+               "a positive integer (a run of 0 iterations would be a finished run with no metrics)", self.iterations)
         _check(self.steps_per_iteration >= 1, "steps_per_iteration", "a positive integer",
                self.steps_per_iteration)
         if self.num_envs is not None:
@@ -331,14 +465,25 @@ class TrainConfig:
     def resolved_cost_gae_lambda(self) -> float:
         return self.gae_lambda if self.cost_gae_lambda is None else self.cost_gae_lambda
 
+    def flat_dict(self) -> dict[str, Any]:
+        """Every setting by its flat name, in declaration order (the groups' in place)."""
+        values: dict[str, Any] = {}
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            if f.name in SETTINGS_GROUPS:
+                values.update({g.name: getattr(value, g.name) for g in dataclasses.fields(value)})
+            else:
+                values[f.name] = value
+        return values
+
     def to_json_dict(self) -> dict[str, Any]:
-        """Plain JSON types (tuples become lists)."""
-        return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
+        """Plain JSON types (tuples become lists), flat keys: ``config.json``'s object."""
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in self.flat_dict().items()}
 
     @classmethod
     def from_json_dict(cls, data: dict[str, Any]) -> "TrainConfig":
         """Inverse of to_json_dict; unknown keys are an error (a config from another version)."""
-        hints = typing.get_type_hints(cls)
+        hints = flat_type_hints(cls)
         unknown = sorted(set(data) - set(hints))
         if unknown:
             raise ConfigError(f"config has unknown keys {unknown}: written by another version of safe_suite, "
@@ -376,8 +521,47 @@ def _check(ok: bool, name: str, expected: str, value: Any) -> None:
 # --- --set key=value ------------------------------------------------------------------------------------
 
 
-def field_names(config_type: type) -> list[str]:
-    return [f.name for f in dataclasses.fields(config_type)]
+def _groups_of(config_type: type) -> dict[str, type]:
+    return SETTINGS_GROUPS if config_type is TrainConfig else {}
+
+
+def flat_fields(config_type: type) -> list[tuple[Optional[str], dataclasses.Field]]:
+    """(group or None, field) of every setting of a config dataclass, a group's settings in its place."""
+    groups = _groups_of(config_type)
+    result: list[tuple[Optional[str], dataclasses.Field]] = []
+    for f in dataclasses.fields(config_type):
+        if f.name in groups:
+            result.extend((f.name, g) for g in dataclasses.fields(groups[f.name]))
+        else:
+            result.append((None, f))
+    return result
+
+
+def flat_field_names(config_type: type) -> list[str]:
+    """The flat setting names: the keys of ``--set`` and of ``config.json``."""
+    return [f.name for _, f in flat_fields(config_type)]
+
+
+field_names = flat_field_names
+
+
+def flat_type_hints(config_type: type) -> dict[str, Any]:
+    """Each flat setting's type."""
+    hints = dict(typing.get_type_hints(config_type))
+    for group, cls in _groups_of(config_type).items():
+        del hints[group]
+        hints.update(typing.get_type_hints(cls))
+    return hints
+
+
+def with_settings(config: Any, **settings: Any) -> Any:
+    """A copy of ``config`` with settings changed by their flat names (``dataclasses.replace`` for groups too)."""
+    return dataclasses.replace(config, **settings)
+
+
+def _suggestion(key: str, names: Sequence[str]) -> str:
+    close = difflib.get_close_matches(key, names, n=1, cutoff=0.6)
+    return f"; did you mean {close[0]!r}?" if close else ""
 
 
 def field_docs(config_type: type) -> dict[str, str]:
@@ -446,8 +630,8 @@ def apply_overrides(config: Any, assignments: Sequence[str]) -> Any:
     An unknown key, a missing ``=`` or a value of the wrong type raises ConfigError with a one-line
     message (for an unknown key: the list of valid keys).
     """
-    hints = typing.get_type_hints(type(config))
-    names = field_names(type(config))
+    hints = flat_type_hints(type(config))
+    names = flat_field_names(type(config))
     changes: dict[str, Any] = {}
     for assignment in assignments:
         key, sep, text = assignment.partition("=")
@@ -455,7 +639,8 @@ def apply_overrides(config: Any, assignments: Sequence[str]) -> Any:
         if not sep or not key:
             raise ConfigError(f"--set expects KEY=VALUE, got {assignment!r}")
         if key not in names:
-            raise ConfigError(f"unknown setting {key!r}; valid keys: {', '.join(names)}")
+            raise ConfigError(f"unknown setting {key!r}{_suggestion(key, names)} "
+                              f"(safe-suite train --help lists every setting)")
         try:
             changes[key] = parse_value(text.strip(), hints[key])
         except ValueError as error:
@@ -495,18 +680,28 @@ def task_defaults_help() -> str:
 
 
 def config_help(config_type: type = TrainConfig) -> str:
-    """One line per field: name (type, default) and its docstring, for ``--help``."""
-    docs = field_docs(config_type)
+    """One line per setting: name = default: its docstring, for ``--help``; a group's settings under its heading."""
     lines = []
-    for f in dataclasses.fields(config_type):
+    heading: Optional[str] = ""  # no heading yet
+    groups = _groups_of(config_type)
+    docs = field_docs(config_type)
+    for group, f in flat_fields(config_type):
+        if group != heading:
+            heading = group
+            title = (groups[group].__doc__ or group).strip().splitlines()[0] if group else "Every algorithm's settings."
+            lines.append(f" {title}")
+        group_docs = field_docs(groups[group]) if group else docs
         default = f.default if f.default is not dataclasses.MISSING else None
-        lines.append(f"  {f.name} = {default!r}: {docs.get(f.name, '')}")
+        lines.append(f"  {f.name} = {default!r}: {group_docs.get(f.name, '')}")
     return "\n".join(lines)
 
 
 __all__ = [
-    "ALGORITHMS", "PAPER_ALGORITHMS", "TASK_DEFAULTS", "ConfigError", "TaskDefaults", "TrainConfig", "apply_overrides",
+    "ALGORITHMS", "PAPER_ALGORITHMS", "PRESETS", "Preset", "preset_assignments", "presets_help",
+    "TASK_DEFAULTS", "ConfigError", "TaskDefaults", "TrainConfig", "apply_overrides",
     "config_for_task", "config_help", "task_defaults_help", "default_dual_lr", "task_defaults",
     "default_num_envs",
-    "field_docs", "field_names", "parse_value",
+    "field_docs", "field_names", "flat_field_names", "flat_type_hints", "parse_value", "with_settings",
+    "SETTINGS_GROUPS", "CRPOSettings", "CRPOVariantSettings", "PDOSettings", "CPOSettings", "PPOSettings",
+    "LagrangeSettings", "PIDSettings",
 ]

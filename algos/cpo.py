@@ -51,16 +51,14 @@ from __future__ import annotations
 
 import itertools
 import math
-from typing import TYPE_CHECKING, Callable, NamedTuple, Optional
+from typing import Callable, NamedTuple, Optional, Sequence
 
 import numpy as np
 import torch
 
+from algos.core import PolicyBatch, StepContext, StepTarget, refuse_request
 from algos.networks import Policy, flat_parameters, set_flat_parameters
 from algos.trust_region import conjugate_gradient, fisher_vector_product, flat_grad
-
-if TYPE_CHECKING:  # algos.trpo imports solve_cpo_step (CRPO's projection_slack)
-    from algos.trpo import PolicyBatch
 
 HessianVectorProduct = Callable[[np.ndarray], np.ndarray]
 
@@ -420,3 +418,44 @@ def cpo_step(policy: Policy, batch: PolicyBatch, constraint_values: np.ndarray, 
             return CPOStepInfo(float(before[0]), float(change[0]), kl, fraction, solution)
     set_flat_parameters(policy, old_flat)
     return CPOStepInfo(float(before[0]), 0.0, 0.0, 0.0, solution)
+
+
+class CPOPolicyStep:
+    """:func:`cpo_step` as a :class:`algos.core.PolicyStep`: the constraints c_i = J_i - d_i from the context.
+
+    ``cost_units="episode"`` (the default) keeps the cost advantages raw and scales B by the batch's
+    samples per finished episode, so that B x predicts the change of J_i, the units of c; ``"omnisafe"``
+    standardises them and uses c as is, as OmniSafe's cpo.py does (mixing the two units).
+    """
+
+    def __init__(self, policy: Policy, cost_names: Sequence[str], max_kl: float, cg_iterations: int,
+                 cg_damping: float, line_search_steps: int, line_search_backtrack: float,
+                 fvp_subsample: int = 1, cost_units: str = "episode", standardize_cost_advantages: bool = True):
+        self.policy, self.cost_names = policy, tuple(cost_names)
+        self.max_kl, self.cg_iterations, self.cg_damping = max_kl, cg_iterations, cg_damping
+        self.line_search_steps, self.line_search_backtrack = line_search_steps, line_search_backtrack
+        self.fvp_subsample = fvp_subsample
+        self.episode_units = cost_units == "episode"
+        self.standardizes_cost_advantages = standardize_cost_advantages and not self.episode_units
+        self.last: Optional[CPOStepInfo] = None
+
+    def step(self, batch: PolicyBatch, target: StepTarget, context: StepContext) -> CPOStepInfo:
+        refuse_request("CPO's step", target)
+        # c_i = J_i - d_i in undiscounted episode cost. With raw cost advantages the surrogate's
+        # gradient B_i is per sample; times the samples per finished episode it predicts the change of
+        # J_i (an episode's cost is the sum of its steps' costs), the units of c.
+        samples = batch.observations.shape[0]
+        scale = samples / max(context.episodes, 1) if self.episode_units else 1.0
+        self.last = cpo_step(self.policy, batch, context.estimates - context.cost_limits, self.max_kl,
+                             self.cg_iterations, self.cg_damping, self.line_search_steps,
+                             self.line_search_backtrack, self.fvp_subsample, scale)
+        return self.last
+
+    def columns(self) -> dict[str, float | str]:
+        return {} if self.last is None else self.last.columns(self.cost_names)
+
+    def state_dict(self) -> Optional[dict]:
+        return None
+
+    def load_state_dict(self, state: Optional[dict]) -> None:
+        pass

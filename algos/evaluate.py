@@ -12,7 +12,16 @@ import torch
 from algos.config import TrainConfig
 from algos.networks import ObservationNormalizer, Policy, make_policy
 from algos.rollout import env_actions
-from algos.run_folder import CHECKPOINT, OUTPUT_POLICY, CorruptFile, config_from_data, load_torch_file
+from algos.run_folder import (
+    CHECKPOINT,
+    CONFIG,
+    MANIFEST,
+    METRICS,
+    OUTPUT_POLICY,
+    CorruptFile,
+    config_from_data,
+    load_torch_file,
+)
 from algos.train import make_vector_env
 
 
@@ -27,9 +36,22 @@ class Evaluation(NamedTuple):
     deterministic: bool
 
 
+RUN_FILES_NOT_POLICIES = {CONFIG: "the run's settings", METRICS: "the run's per-iteration metrics",
+                          MANIFEST: "the run's manifest (its state and checksums)"}
+"""A run folder's other files, by name, with what each holds (a --checkpoint naming one is told so)."""
+
+
 def resolve_policy_file(path: str | os.PathLike) -> Path:
-    """A file as given, or for a run folder its policy_out.pt (CRPO's w_out) else checkpoint.pt."""
+    """A file as given, or for a run folder its policy_out.pt (CRPO's w_out) else checkpoint.pt.
+
+    A run folder's other files (config.json, metrics.csv, run.json) are refused with a CorruptFile that
+    says what the file is and what eval reads instead.
+    """
     candidate = Path(path)
+    if candidate.name in RUN_FILES_NOT_POLICIES and candidate.is_file():
+        raise CorruptFile(f"{candidate} holds {RUN_FILES_NOT_POLICIES[candidate.name]}, not a policy (not a safe-suite "
+                          f"checkpoint); give the run's {CHECKPOINT} or {OUTPUT_POLICY}, or the run folder "
+                          f"{candidate.parent} (its {OUTPUT_POLICY}, else {CHECKPOINT})")
     if candidate.is_dir():
         for name in (OUTPUT_POLICY, CHECKPOINT):
             if (candidate / name).exists():

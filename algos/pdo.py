@@ -13,7 +13,7 @@ from typing import Sequence
 
 import numpy as np
 
-from algos.trpo import StepTarget
+from algos.core import StepTarget
 
 
 def dual_ascent(lambdas: np.ndarray, estimates: np.ndarray, limits: np.ndarray,

@@ -35,8 +35,8 @@ from typing import Sequence
 
 import numpy as np
 
+from algos.core import StepTarget
 from algos.pdo import lagrangian_target, lambda_columns
-from algos.trpo import StepTarget
 
 PID_KP = 0.1  # OmniSafe TRPOPID.yaml / CPPOPID.yaml, lagrange_cfgs.pid_kp
 PID_KI = 0.01  # pid_ki

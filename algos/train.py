@@ -8,9 +8,9 @@ One iteration (Algorithm 1 of the CRPO paper, with TRPO as the inner optimiser):
 3. constraint estimation (line 4): J_i from the batch, by default the mean undiscounted cost of the
    episodes the batch finished;
 4. the weighting rule (TRPO: reward; CRPO: lines 5-10; PDO: dual ascent; TRPO-PID: a PID controller;
-   PPO-Lag: Adam on the multipliers) picks the advantage weights, and one policy step follows them:
-   the TRPO step (``trpo.trpo_step``), PPO-clip epochs (``ppo.ppo_step``), or for CPO its constrained
-   trust-region step (``cpo.cpo_step``), which takes the constraints itself;
+   PPO-Lag: Adam on the multipliers) picks the advantage weights, and the policy step follows them
+   (the TRPO step, PPO-clip epochs, or CPO's constrained step, which takes the constraints itself).
+   ``algos.registry`` says which rule and step an ``--algo`` is; this loop names no algorithm;
 5. checkpoint.pt gets the whole state (the commit point), then metrics.csv its row (``algos.run_folder``
    owns these files and their guarantees: fingerprint, lock, checksum, atomic writes).
 
@@ -25,7 +25,6 @@ A run folder holds ``config.json``, ``run.json``, ``metrics.csv``, ``checkpoint.
 from __future__ import annotations
 
 import copy
-import dataclasses
 import os
 import time
 from dataclasses import dataclass, field
@@ -35,16 +34,13 @@ from typing import Any, Mapping, Optional, Protocol, Sequence
 import numpy as np
 import torch
 
-from algos.config import ConfigError, TrainConfig, default_dual_lr, default_num_envs
-from algos.cpo import cpo_step
-from algos.crpo import CRPOWeighting
+from algos.config import ConfigError, TrainConfig, default_dual_lr, default_num_envs, with_settings
+from algos.core import PolicyBatch, PolicyStep, StepContext, StepTarget, WeightingRule, standardize
+from algos.fast.critic_fit import fit_critics
 from algos.networks import CriticEnsemble, ObservationNormalizer, Policy, make_policy
-from algos.pdo import PDOWeighting
-from algos.pid import PIDWeighting
-from algos.ppo import LagrangeWeighting, make_policy_optimizer, ppo_step
+from algos.registry import algorithm
 from algos.rollout import EpisodeTrace, Rollout, collect_rollout, compute_gae, episode_trace
 from algos.run_folder import CHECKPOINT, RunFolder, config_differences, config_from_data, save_torch_file
-from algos.trpo import PolicyBatch, RewardOnly, StepTarget, WeightingRule, fit_critics, standardize, trpo_step
 
 CHECKPOINT_FORMAT = 2
 """Format 2: the file carries its sha256 (``algos.run_folder``); format 1 files are refused."""
@@ -112,8 +108,8 @@ class TrainingState:
     critics: CriticEnsemble
     critic_optimizer: torch.optim.Optimizer
     normalizer: ObservationNormalizer
-    weighting: WeightingRule  # RewardOnly (TRPO, CPO), CRPOWeighting, PDOWeighting, PIDWeighting, LagrangeWeighting
-    policy_optimizer: Optional[torch.optim.Optimizer] = None  # PPO-Lag's Adam on the policy
+    weighting: WeightingRule  # the algorithm's rule (algos.registry)
+    step: PolicyStep  # the algorithm's policy step, with its own state (PPO: the policy's Adam)
     iterations_done: int = 0
     wall_time: float = 0.0
     output_policy: Optional[dict] = None  # CRPO's w_out bundle
@@ -196,7 +192,7 @@ def resolve_num_envs(config: TrainConfig) -> TrainConfig:
     if config.num_envs is not None:
         return config
     num_envs = default_num_envs(config.steps_per_iteration, max_episode_steps(config.env_id))
-    return dataclasses.replace(config, num_envs=num_envs)
+    return with_settings(config, num_envs=num_envs)
 
 
 def env_costs(env_id: str, cost_limits: Optional[Sequence[float]]) -> tuple[tuple[str, ...], tuple[float, ...]]:
@@ -239,8 +235,8 @@ def _resolve(config: TrainConfig, cost_names: tuple[str, ...], default_limits: t
         raise ConfigError(f"cost_limits needs {num_costs} values ({', '.join(cost_names)}), "
                           f"got {len(config.cost_limits)}")
     dual_lr = config.dual_lr if config.dual_lr is not None else default_dual_lr(config.env_id)
-    resolved = dataclasses.replace(config, cost_limits=default_limits, dual_lr=dual_lr)
-    needs_episodes = config.algo != "trpo" and not (config.algo == "crpo" and config.crpo_estimate == "critic")
+    resolved = with_settings(config, cost_limits=default_limits, dual_lr=dual_lr)
+    needs_episodes = algorithm(config.algo).estimate(config) == "episodes"
     max_steps = max_episode_steps(config.env_id)
     steps_per_env = config.steps_per_iteration // num_envs
     if needs_episodes and max_steps is not None and steps_per_env < max_steps:
@@ -263,22 +259,10 @@ def build_state(config: TrainConfig, venv) -> TrainingState:
     optimizer = torch.optim.Adam(critics.parameters(), lr=config.critic_lr)
     normalizer = ObservationNormalizer(obs_dim, enabled=config.normalize_observations)
     limits = np.asarray(config.cost_limits, dtype=np.float64)
-    if config.algo == "crpo":
-        weighting: WeightingRule = CRPOWeighting(venv.cost_names, limits, config.eta,
-                                                 config.crpo_rule, config.rectification,
-                                                 config.projection_min_kept, config.projection_band,
-                                                 config.projection_slack, config.cost_step_correction)
-    elif config.algo == "pdo" and config.dual_optimizer == "sgd":
-        weighting = PDOWeighting(venv.cost_names, limits, float(config.dual_lr))
-    elif config.algo == "trpo-pid":
-        weighting = PIDWeighting(venv.cost_names, limits, config.pid_kp, config.pid_ki, config.pid_kd,
-                                 config.pid_delay, config.pid_p_ema, config.pid_d_ema, config.pid_init)
-    elif config.algo == "ppo-lag" or (config.algo == "pdo" and config.dual_optimizer == "adam"):
-        weighting = LagrangeWeighting(venv.cost_names, limits, config.lagrange_lr, config.lagrange_init)
-    else:  # trpo; cpo takes its constraints in its own step
-        weighting = RewardOnly(num_costs)
-    policy_optimizer = make_policy_optimizer(policy, config.ppo_lr) if config.algo == "ppo-lag" else None
-    return TrainingState(policy, critics, optimizer, normalizer, weighting, policy_optimizer)
+    parts = algorithm(config.algo)
+    weighting = parts.rule(config, tuple(venv.cost_names), limits)
+    step = parts.step(config, policy, tuple(venv.cost_names))
+    return TrainingState(policy, critics, optimizer, normalizer, weighting, step)
 
 
 def iteration_randomness(seed: int, iteration: int) -> tuple[int, torch.Generator, np.random.Generator]:
@@ -319,21 +303,6 @@ def advantages_and_targets(config: TrainConfig, critics: CriticEnsemble,
     lambdas = np.array([config.gae_lambda] + [config.resolved_cost_gae_lambda] * (num_signals - 1))
     return compute_gae(rollout.signals, values[:-1], next_values, rollout.terminations,
                        rollout.dones, gammas, lambdas)
-
-
-def cost_surrogate_units(advantages: np.ndarray, episodes: int, standardized: bool) -> np.ndarray:
-    """(p,) how much J_i (the mean undiscounted cost per finished episode) changes, to first order, per
-    unit change of cost i's surrogate mean_j [ratio_j A_ij] on the batch's ``advantages`` (B, 1 + p).
-
-    An episode's cost is the sum of its steps' costs, so the per-sample surrogate times the samples per
-    finished episode is the episode cost's (CPO's ``cpo_cost_units="episode"``); a standardised column
-    A / std(A) (its centring has zero expected gradient) adds its std.
-    """
-    scale = np.full(advantages.shape[1] - 1, advantages.shape[0] / max(episodes, 1), dtype=np.float64)
-    if standardized:
-        std = advantages[:, 1:].std(0)
-        scale *= np.where(std > 1e-8, std, 1.0)
-    return scale
 
 
 def run_iteration(config: TrainConfig, state: TrainingState, venv, iteration: int,
@@ -378,13 +347,14 @@ def _learn(config: TrainConfig, state: TrainingState, venv, iteration: int, roll
     # Line 4, constraint estimation.
     episodes = rollout.episodes
     episode_costs = episodes.costs.mean(0) if len(episodes.returns) else np.full(num_signals - 1, np.nan)
-    if config.algo == "crpo" and config.crpo_estimate == "critic":
+    estimate = algorithm(config.algo).estimate(config)
+    if estimate == "critic":
         # J_i ~ mean over the batch's start states of the (freshly fitted) cost critic: the paper's
         # sum_j rho_j Q_i(s_j, a_j) with s_j ~ xi, a_j ~ pi, rho_j = 1 / |B|. Discounted with cost_gamma.
         estimates = _critic_values(state.critics, rollout.episode_starts()).mean(0)[1:]
     else:
         estimates = episode_costs
-    if config.algo != "trpo":  # TRPO's rule ignores the estimates (a batch may finish no episode)
+    if estimate is not None:  # a rule that reads no estimate (TRPO's) runs on batches that finish no episode
         _require_finite(number, "the constraint estimates J_i", estimates)
 
     # Lines 5-10 (CRPO), dual ascent (PDO) or the reward (TRPO): which advantage the step follows.
@@ -393,35 +363,13 @@ def _learn(config: TrainConfig, state: TrainingState, venv, iteration: int, roll
         state.output_policy = policy_bundle(config, state, number)
 
     flat_advantages = advantages.reshape(-1, num_signals)
-    episode_units = config.algo == "cpo" and config.cpo_cost_units == "episode"
-    standardized_costs = config.standardize_cost_advantages and not episode_units
-    columns = slice(None) if standardized_costs else slice(0, 1)
-    # J_i per unit of cost i's surrogate, for a step that budgets J_i (CRPO projection_slack, cost_step_correction).
-    budgets = bool(target.cost_slack) or target.correction is not None
-    cost_units = cost_surrogate_units(flat_advantages, len(episodes.returns), standardized_costs) if budgets else None
+    columns = slice(None) if state.step.standardizes_cost_advantages else slice(0, 1)
+    context = StepContext(estimates, np.asarray(config.cost_limits, dtype=np.float64), flat_advantages,
+                          len(episodes.returns), generator)
     flat_advantages = standardize(flat_advantages, columns)
     actions = torch.from_numpy(rollout.actions.reshape(observations.shape[0], *rollout.actions.shape[2:]))
     batch = PolicyBatch(observations, actions, torch.from_numpy(flat_advantages.astype(np.float32)))
-    step_columns: dict[str, Any] = {}
-    if config.algo == "cpo":
-        # c_i = J_i - d_i in undiscounted episode cost. With raw cost advantages the surrogate's
-        # gradient B_i is per sample; times the samples per finished episode it predicts the change of
-        # J_i (an episode's cost is the sum of its steps' costs), the units of c.
-        scale = observations.shape[0] / max(len(episodes.returns), 1) if episode_units else 1.0
-        limits = np.asarray(config.cost_limits, dtype=np.float64)
-        info = cpo_step(state.policy, batch, estimates - limits, config.max_kl, config.cg_iterations,
-                        config.cg_damping, config.line_search_steps, config.line_search_backtrack,
-                        config.fvp_subsample, scale)
-        step_columns = info.columns(tuple(venv.cost_names))
-    elif config.algo == "ppo-lag":
-        assert state.policy_optimizer is not None
-        info = ppo_step(state.policy, batch, target, state.policy_optimizer, generator, config.ppo_clip,
-                        config.ppo_epochs, config.ppo_minibatch, config.ppo_target_kl, config.ppo_max_grad_norm)
-        step_columns = {"ppo_epochs": info.epochs, "ppo_clip_fraction": info.clip_fraction}
-    else:
-        info = trpo_step(state.policy, batch, target, config.max_kl, config.cg_iterations,
-                         config.cg_damping, config.line_search_steps, config.line_search_backtrack,
-                         config.fvp_subsample, cost_units)
+    info = state.step.step(batch, target, context)
     _require_finite(number, "the policy surrogate loss", info.surrogate)
     _require_finite(number, "the policy parameters",
                     torch.cat([p.reshape(-1) for p in state.policy.parameters()]))
@@ -437,8 +385,8 @@ def _learn(config: TrainConfig, state: TrainingState, venv, iteration: int, roll
     for name, value in zip(venv.cost_names, episode_costs):
         row[f"cost_{name}"] = float(value)
     row.update(state.weighting.columns())
-    row.update(step_columns)
-    if config.algo == "crpo" and config.crpo_estimate == "critic":
+    row.update(state.step.columns())
+    if estimate == "critic":
         for name, value in zip(venv.cost_names, estimates):
             row[f"estimate_{name}"] = float(value)
     row.update({
@@ -490,7 +438,7 @@ def checkpoint_dict(config: TrainConfig, state: TrainingState) -> dict:
         "normalizer": _normalizer_state(state.normalizer),
         "weighting": state.weighting.state_dict(),
         "output_policy": state.output_policy,
-        "policy_optimizer": None if state.policy_optimizer is None else state.policy_optimizer.state_dict(),
+        "policy_optimizer": state.step.state_dict(),  # the step's own state (PPO's Adam), the key of format 2
         "metrics": state.metrics,
     }
 
@@ -504,8 +452,7 @@ def restore_state(state: TrainingState, checkpoint: dict) -> None:
     state.iterations_done = int(checkpoint["iterations_done"])
     state.wall_time = float(checkpoint["wall_time"])
     state.output_policy = checkpoint["output_policy"]
-    if state.policy_optimizer is not None:
-        state.policy_optimizer.load_state_dict(checkpoint["policy_optimizer"])
+    state.step.load_state_dict(checkpoint["policy_optimizer"])
     state.metrics = list(checkpoint["metrics"])
 
 
@@ -627,7 +574,7 @@ def format_summary(result: TrainResult) -> str:
     lines = []
     m = result.last_metrics
     if m:
-        costs = ", ".join(f"{name} {float(m[f'cost_{name}']):.1f} (limit {limit:g})"
+        costs = ", ".join(f"cost {name} {float(m[f'cost_{name}']):.1f} (limit {limit:g})"
                           for name, limit in zip(result.cost_names, result.cost_limits))
         lines.append(f"iteration {m['iteration']}: return {float(m['return']):.1f}, {costs}")
     total = result.seconds

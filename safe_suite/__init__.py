@@ -23,6 +23,8 @@ cost (``safe_suite/envs/velocity.py`` holds the table of robots).
 
 import os
 import sys
+from importlib.metadata import PackageNotFoundError
+from importlib.metadata import version as _distribution_version
 
 from gymnasium.envs.registration import register, registry
 
@@ -31,7 +33,10 @@ from gymnasium.envs.registration import register, registry
 if sys.platform.startswith("linux") and not os.environ.get("DISPLAY"):
     os.environ.setdefault("MUJOCO_GL", "egl")
 
-__version__ = "0.1.0"
+try:  # the installed distribution's version (pyproject.toml's), one source for it
+    __version__ = _distribution_version("safe_suite")
+except PackageNotFoundError:  # a source tree on sys.path, not installed
+    __version__ = "0+unknown"
 
 ENV_IDS = (
     "SafeCartPole-v0",

@@ -1,4 +1,4 @@
-"""``safe-suite perf``: env-steps/s of the suite's envs beside their references, in one process.
+"""``safe-suite perf``'s measurements: env-steps/s of the suite's envs beside their references, in one process.
 
 Every candidate runs the same number of steps per round; rounds are interleaved (candidate A,
 B, C, A, B, C, ...) so that a noisy, shared machine slows them alike, and the table reports the
@@ -23,19 +23,18 @@ A fourth, ``--tables training`` (not run by default: minutes per robot), times t
 on one core: the physics limit (a bare Batch of the trainer's 20 sub-envs on one thread), the
 single env, the batched env as the trainer makes it, and ``algos.train.train`` of CRPO with the
 task's defaults for a few 20,000-step iterations, end to end and split into rollout and update.
-torch and the trainers are imported only by that table.
+torch and the trainers are imported only by that table. The command line (options, printing) is
+:mod:`safe_suite.cli.perf`.
 """
 
 from __future__ import annotations
 
-import argparse
 import os
 import statistics
-import tempfile
 import time
 import warnings
 from dataclasses import dataclass, field
-from typing import Callable, Sequence
+from typing import Callable
 
 import gymnasium
 import mujoco
@@ -674,84 +673,3 @@ def format_training_table(rows: list[TrainingRow]) -> str:
 
 TABLES = ("envs", "recording", "velocity", "training")
 DEFAULT_TABLES = ("envs", "recording", "velocity")  # training takes minutes per robot: asked for by name
-
-
-def _names(text: str, allowed: Sequence[str], option: str) -> list[str]:
-    names = [name.strip() for name in text.split(",") if name.strip()]
-    unknown = [name for name in names if name not in allowed]
-    if not names or unknown:
-        raise ValueError(f"{option} {text!r}: expected a comma-separated list of {', '.join(allowed)}")
-    return names
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--rounds", type=int, default=5, help="interleaved rounds per candidate (median reported)")
-    parser.add_argument("--scale", type=float, default=1.0, help="multiplies the steps per round")
-    parser.add_argument("--tables", default=",".join(DEFAULT_TABLES),
-                        help=f"comma-separated tables to measure, of {', '.join(TABLES)} (default: "
-                             f"{', '.join(DEFAULT_TABLES)}; training, a few minutes per robot, only when named)")
-    parser.add_argument("--clock", choices=("wall", "cpu"), default="wall",
-                        help="clock of the envs and velocity tables (training: always wall). wall: elapsed time "
-                             "(default); cpu: the process's CPU time, all threads, steadier on a loaded machine "
-                             "(for a multi-threaded batch it counts work, not elapsed time)")
-    parser.add_argument("--robots", default=None,
-                        help="comma-separated robots of the velocity and training tables (default: all six), "
-                             "e.g. hopper,half_cheetah")
-
-
-def run(args: argparse.Namespace) -> int:
-    from safe_suite.envs.velocity import ROBOTS
-
-    try:
-        tables = _names(args.tables, TABLES, "--tables")
-        robots = _names(args.robots, list(ROBOTS), "--robots") if args.robots is not None else list(ROBOTS)
-    except ValueError as error:
-        print(f"safe-suite perf: error: {error}")
-        return 2
-    if args.rounds < 1 or not args.scale > 0:
-        print("safe-suite perf: error: --rounds must be >= 1 and --scale > 0")
-        return 2
-    print(f"safe-suite perf: {args.rounds} interleaved rounds, median env-steps/s, {os.cpu_count()} CPUs, "
-          f"mujoco {mujoco.__version__}, gymnasium {gymnasium.__version__}")
-    clock = time.process_time if args.clock == "cpu" else time.perf_counter
-    if "envs" in tables:
-        groups = build_candidates(args.scale)
-        measure(groups, args.rounds, clock)
-        print(format_table(groups))
-        print()
-        print("ratios of medians, measured side by side in this run:")
-        for line in ratio_lines(groups):
-            print("  " + line)
-        print()
-    if "recording" in tables:
-        print(f"rerun recording overhead (same episodes plain vs recorded to .rrd, median of {args.rounds} "
-              f"interleaved rounds; goal <= {100 * RECORDING_OVERHEAD_GOAL:.0f}%):")
-        with tempfile.TemporaryDirectory() as folder:
-            cases = build_recording_cases(folder, args.scale)
-            measure_recording(cases, args.rounds)
-            print(format_recording_table(cases))
-        print()
-    if "velocity" in tables:
-        groups = build_velocity_candidates(robots, args.scale)
-        measure(groups, args.rounds, clock)
-        print(f"velocity tasks: env steps/s ({args.clock} clock), medians of {args.rounds} interleaved rounds "
-              "(single: through gymnasium.make, random actions, resets included; batched: vector_entry_point, "
-              "NEXT_STEP autoreset, default threads; physics limit: bare mujoco.batch, the same trajectory)")
-        print(format_velocity_table(groups))
-        print("memory beyond the model, resident:")
-        for line in velocity_memory_lines(robots):
-            print("  " + line)
-        print()
-    if "training" in tables:
-        rows = build_training_rows(robots, args.scale)
-        with tempfile.TemporaryDirectory() as folder:
-            measure_training(rows, args.rounds, folder)
-        steps = rows[0].steps_per_iteration if rows else TRAINING_STEPS
-        print(f"training: env steps/s (wall clock), one core: medians of {args.rounds} interleaved rounds of "
-              f"{steps:,} steps (physics limit: bare mujoco.batch of {TRAINING_ENVS} sims on one thread replaying the "
-              f"batched env's trajectory; single: through gymnasium.make; batched: {TRAINING_ENVS} envs, one thread, "
-              f"SAME_STEP), and `safe-suite train` of CRPO with the task's defaults ({steps:,} steps per iteration, "
-              f"{TRAINING_ENVS} sub-envs, one torch thread), {TRAINING_ITERATIONS} iterations end to end; rollout: "
-              "env steps/s while collecting")
-        print(format_training_table(rows))
-    return 0

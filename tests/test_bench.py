@@ -5,6 +5,9 @@ from __future__ import annotations
 import csv
 import json
 import math
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -12,7 +15,7 @@ import pytest
 
 from algos.config import TrainConfig
 from algos.run_folder import RunFolder
-from safe_suite.bench import report
+from safe_suite.bench import data, figures, report, summaries
 from safe_suite.cli import main
 
 TINY = ["--set", "steps_per_iteration=400", "--quiet"]
@@ -131,7 +134,7 @@ def test_summary_matches_a_hand_computation(tmp_path):
     zone0 = [50.0] * 12 + [20.0] * 18
     write_run(tmp_path, ENV, "crpo", 0, returns=list(range(30)), costs=[(z, 1.0) for z in zone0])
     write_run(tmp_path, ENV, "crpo", 1, returns=[100.0] * 30, costs=[(40.0, 1.0)] * 30)
-    (summary,) = report.summarize(report.load_bench(tmp_path).runs)
+    (summary,) = summaries.summarize(data.load_bench(tmp_path).runs)
     final0, final1 = np.mean(range(20, 30)), 100.0
     assert summary.final_return.mean == pytest.approx((final0 + final1) / 2)
     assert summary.final_return.std == pytest.approx(abs(final0 - final1) / 2)
@@ -149,7 +152,7 @@ def test_report_window_and_min_return_column_count_seeds_by_hand(tmp_path, capsy
     # seed 0 ends at return 50 feasible over the last 2 iterations but not over the last 4; seed 1 at 10.
     write_run(tmp_path, ENV, "crpo", 0, returns=[0.0, 0.0, 50.0, 50.0], costs=[(90.0, 0.0)] * 2 + [(10.0, 0.0)] * 2)
     write_run(tmp_path, ENV, "crpo", 1, returns=[10.0] * 4, costs=[(0.0, 0.0)] * 4)
-    (summary,) = report.summarize(report.load_bench(tmp_path).runs, window=2)
+    (summary,) = summaries.summarize(data.load_bench(tmp_path).runs, window=2)
     assert summary.final_return.mean == pytest.approx(30.0)
     assert summary.feasible_fraction == 1.0
     assert summary.steps_per_second.mean == pytest.approx(4000 / 8.0)  # 1000 steps and 2 s per iteration
@@ -173,24 +176,24 @@ def test_a_sweep_figure_takes_the_default_run_and_figure_one_leaves_multi_valued
     write_run(tmp_path, ENV, "crpo-eta=10", 0, eta=10.0, **flat)
     write_run(tmp_path, ENV, "crpo-rectification=projected", 0, rectification="projected", **flat)
     write_run(tmp_path, ENV, "trpo", 0, eta=0.5, **flat)
-    figures = report.figure_curves(report.load_bench(tmp_path).runs)
-    assert list(figures[f"curves_{ENV}.png"][1]) == ["crpo", "crpo-rectification=projected", "trpo"]
-    assert list(figures[f"sweep_{ENV}_crpo_eta.png"][1]) == ["eta=10", "eta=2", "eta=0.5 (default)"]
+    drawn = figures.figure_curves(data.load_bench(tmp_path).runs)
+    assert list(drawn[f"curves_{ENV}.png"][1]) == ["crpo", "crpo-rectification=projected", "trpo"]
+    assert list(drawn[f"sweep_{ENV}_crpo_eta.png"][1]) == ["eta=10", "eta=2", "eta=0.5 (default)"]
     # The default run's rectification (plain, from its config.json) joins the one-value sweep.
-    assert list(figures[f"sweep_{ENV}_crpo_rectification.png"][1]) == [
+    assert list(drawn[f"sweep_{ENV}_crpo_rectification.png"][1]) == [
         "rectification=plain (default)", "rectification=projected"]
 
 
 def test_variant_settings_parse_values_with_minus_signs():
-    assert report._settings("pdo-dual_lr=1e-4") == {"dual_lr": "1e-4"}
-    assert report._settings("crpo-eta=2-rectification=projected") == {"eta": "2", "rectification": "projected"}
-    assert report._settings("trpo") == {}
+    assert data.variant_settings("pdo-dual_lr=1e-4") == {"dual_lr": "1e-4"}
+    assert data.variant_settings("crpo-eta=2-rectification=projected") == {"eta": "2", "rectification": "projected"}
+    assert data.variant_settings("trpo") == {}
 
 
 def test_never_feasible_is_nan():
-    run = report.RunData("E", "trpo", 0, Path("."), ("zone",), (1.0,), np.arange(1, 4.0), np.zeros(3),
+    run = data.RunData("E", "trpo", 0, Path("."), ("zone",), (1.0,), np.arange(1, 4.0), np.zeros(3),
                          np.array([[0.0], [0.0], [5.0]]), 1.0)
-    assert math.isnan(report.steps_to_kept_feasibility(run, window=1))
+    assert math.isnan(summaries.steps_to_kept_feasibility(run, window=1))
 
 
 def test_claims_on_synthetic_runs_match_hand_computed_numbers(tmp_path):
@@ -254,9 +257,68 @@ def test_a_killed_local_worker_fails_only_its_run_and_a_fresh_worker_takes_the_r
 def test_a_cost_panel_far_above_its_limit_is_log_scaled_above_the_limit(tmp_path):
     write_run(tmp_path, ENV, "trpo", 0, returns=[1.0] * 3, costs=[(300.0, 1.0)] * 3)  # zone 10x its limit of 30
     write_run(tmp_path, ENV, "crpo", 0, returns=[1.0] * 3, costs=[(29.0, 1.0)] * 3)
-    runs = report.load_bench(tmp_path).runs
-    figure = report.draw_figure("t", {"crpo": [r for r in runs if r.variant == "crpo"],
+    runs = data.load_bench(tmp_path).runs
+    figure = figures.draw_figure("t", {"crpo": [r for r in runs if r.variant == "crpo"],
                                       "trpo": [r for r in runs if r.variant == "trpo"]})
     _, zone, angle = figure.axes[:3]
     assert zone.get_yscale() == "symlog" and "log above the limit" in zone.get_title()
     assert angle.get_yscale() == "linear"  # angle 1.0 against a limit of 10
+
+
+# --- a closed stdout, claim (b)'s ties, the averaged window ------------------------------------------
+
+
+def _with_closed_stdout(*argv: str, cwd: Path) -> subprocess.CompletedProcess:
+    """``python -m safe_suite ARGV`` writing into a pipe whose reader has already gone (``| head -0``)."""
+    read_end, write_end = os.pipe()
+    os.close(read_end)
+    try:
+        return subprocess.run([sys.executable, "-m", "safe_suite", *argv], stdout=write_end, stderr=subprocess.PIPE,
+                              text=True, cwd=cwd, timeout=300)
+    finally:
+        os.close(write_end)
+
+
+def test_a_reader_that_closes_stdout_early_ends_report_and_bench_quietly(tmp_path):
+    write_run(tmp_path / "bench", ENV, "crpo", 0, returns=[1.0] * 3, costs=[(0.0, 0.0)] * 3)
+    done = _with_closed_stdout("report", str(tmp_path / "bench"), cwd=tmp_path)
+    assert done.returncode == 141 and done.stderr == "", done.stderr
+    done = _with_closed_stdout("bench", "--algos", "trpo", "--seeds", "1", "--iterations", "1", "--quiet",
+                               "--set", "steps_per_iteration=400", "--out", str(tmp_path / "b"), cwd=tmp_path)
+    assert done.returncode == 141 and done.stderr == "", done.stderr
+    assert not (tmp_path / "b" / ENV / "trpo" / "seed_0" / "metrics.csv").exists()  # stopped at its first line
+    done = _with_closed_stdout("--help", cwd=tmp_path)  # argparse swallows the failed write: 0 or 141, quietly
+    assert done.returncode in (0, 141) and done.stderr == "", done.stderr
+
+
+def test_claim_b_is_a_tie_not_held_when_both_track_their_limits_alike(tmp_path):
+    from safe_suite.bench.claims import claims_for_folder
+
+    for variant in ("crpo", "pdo"):  # both at half their limits: |J/d - 1| = 0.50 each
+        for seed in (0, 1):
+            write_run(tmp_path, ENV, variant, seed, returns=[100.0 + seed] * 12, costs=[(15.0, 5.0)] * 12)
+    text = claims_for_folder(tmp_path)
+    assert "mean |J/d - 1| CRPO 0.50 vs PDO 0.50 -> a tie" in text
+    line = next(line for line in text.splitlines() if "(b) tracking" in line)
+    assert "-> holds" not in line
+    # Equal as printed is a tie too: CRPO's 0.499 (zone 15.06 of 30) prints as PDO's 0.50.
+    other = tmp_path / "printed"
+    for seed in (0, 1):
+        write_run(other, ENV, "crpo", seed, returns=[100.0] * 12, costs=[(15.06, 5.0)] * 12)
+        write_run(other, ENV, "pdo", seed, returns=[100.0] * 12, costs=[(15.0, 5.0)] * 12)
+    assert "CRPO 0.50 vs PDO 0.50 -> a tie" in claims_for_folder(other)
+
+
+def test_the_table_names_the_iterations_it_averaged_when_runs_are_shorter_than_the_window(tmp_path, capsys):
+    for seed in (0, 1):
+        write_run(tmp_path, ENV, "crpo", seed, returns=[1.0, 2.0], costs=[(0.0, 0.0)] * 2)
+    assert main(["report", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "of the last 2 iterations (all the runs have; the window is 10)" in out and "last 10 iterations" not in out
+    # Runs of different lengths: the range, and the window.
+    write_run(tmp_path, ENV, "pdo", 0, returns=[1.0] * 12, costs=[(0.0, 0.0)] * 12)
+    assert main(["report", str(tmp_path)]) == 0
+    assert "of the last 2-10 iterations (the window of 10, or all a shorter run has)" in capsys.readouterr().out
+    # As long as the window or longer: as before.
+    assert main(["report", str(tmp_path), "--window", "2"]) == 0
+    assert "of the last 2 iterations\n" in capsys.readouterr().out

@@ -8,9 +8,10 @@ import pytest
 import scipy.optimize
 import torch
 
+from algos.core import PolicyBatch, StepTarget
 from algos.cpo import cpo_step, solve_cpo_step
 from algos.networks import CategoricalPolicy, flat_parameters
-from algos.trpo import PolicyBatch, StepTarget, trpo_step
+from algos.trpo import trpo_step
 
 torch.set_num_threads(1)
 

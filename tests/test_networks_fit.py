@@ -3,7 +3,7 @@
 ``reference_fit_critics`` below is the fit as it was before ``EnsembleRegression`` and ``FlatAdam``
 (autograd through ``CriticEnsemble.forward`` and ``torch.optim.Adam.step``), kept here as the
 independent computation. Run this file as a script for the side-by-side timing quoted in
-``algos.trpo.fit_critics``::
+``algos.fast.critic_fit.fit_critics``::
 
     python tests/test_networks_fit.py [rounds]
 """
@@ -17,8 +17,9 @@ import time
 import pytest
 import torch
 
-from algos.networks import CriticEnsemble, EnsembleRegression
-from algos.trpo import FlatAdam, fit_critics
+from algos.fast.adam import FlatAdam
+from algos.fast.critic_fit import EnsembleRegression, fit_critics
+from algos.networks import CriticEnsemble
 
 torch.set_num_threads(1)
 

@@ -21,9 +21,12 @@ import numpy as np
 import pytest
 import torch
 
+from algos.core import PolicyBatch, StepTarget
+from algos.fast.adam import FlatAdam, flat_adam_from, write_adam_state
+from algos.fast.ppo_gradient import SurrogateGradient
+from algos.lagrange import LagrangeWeighting
 from algos.networks import CategoricalPolicy, GaussianPolicy, flat_parameters
-from algos.ppo import LagrangeWeighting, PPOInfo, SurrogateGradient, clipped_surrogate, make_policy_optimizer, ppo_step
-from algos.trpo import FlatAdam, PolicyBatch, StepTarget, flat_adam_from, write_adam_state
+from algos.ppo import PPOInfo, clipped_surrogate, make_policy_optimizer, ppo_step
 
 torch.set_num_threads(1)
 
@@ -142,9 +145,12 @@ def test_gaussian_policy_step_stays_finite_and_improves():
 
 
 def test_preserve_reward_targets_are_refused():
+    """A variant's request (CRPO's projected rectification, a property of the natural direction) is refused."""
+    from algos.variants.crpo_projected import Protection
+
     policy = _policy()
-    with pytest.raises(ValueError, match="preserve"):
-        ppo_step(policy, _batch(), StepTarget(np.array([0.0, -1.0]), preserve_reward=True),
+    with pytest.raises(ValueError, match="request"):
+        ppo_step(policy, _batch(), StepTarget(np.array([0.0, -1.0]), request=Protection(preserve_reward=True)),
                  make_policy_optimizer(policy), torch.Generator().manual_seed(0))
 
 
@@ -278,7 +284,8 @@ def _surrogate_batch(policy, obs_dim, num_actions, num_samples, tie, seed=0):
         log_prob = policy.log_prob(observations, actions)
     ratios = 0.5 + 1.2 * torch.rand(num_samples, generator=g, dtype=dtype)
     old_log_prob = log_prob - torch.log(ratios)
-    old_log_prob[tie] = log_prob[tie]
+    with torch.no_grad():  # rho = 1 exactly on the tie rows, as the minibatch of exactly those rows computes it
+        old_log_prob[tie] = policy.log_prob(observations[tie], actions[tie])  # (a whole-batch forward may round otherwise)
     advantages = torch.randn(num_samples, generator=g, dtype=dtype)
     advantages[::17] = 0.0
     return observations, actions, old_log_prob, advantages

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 import safe_suite  # noqa: F401  (registers the ids)
-from safe_suite import record_cli
+from safe_suite.cli import record as record_cli
 from safe_suite.envs import cartpole
 from safe_suite.recording import (
     INFINITE_PLANE_HALF_SIZE,
@@ -585,6 +585,114 @@ def test_qpos_from_observations_inverts_the_envs_observation_function(env_id):
     np.testing.assert_allclose(np.sin(recovered), np.sin(qpos), atol=1e-12)
     if env_id == "SafeCartPole-v0":
         np.testing.assert_array_equal(recovered[:, 0], qpos[:, 0])
+
+
+class _ScaledCartPole(cartpole.SafeCartPoleEnv):
+    """A task family the recorder has never heard of: CartPole observed as [theta (deg), x (cm),
+    theta_dot, x_dot]. It says how its observations map to joint positions, and nothing else."""
+
+    def __init__(self, **kwargs):
+        super().__init__(**kwargs)
+        self.observation_space = gymnasium.spaces.Box(-np.inf, np.inf, (4,), np.float64)
+
+    @staticmethod
+    def _scaled(observation: np.ndarray) -> np.ndarray:
+        x, x_dot, theta, theta_dot = observation
+        return np.array([np.degrees(theta), 100.0 * x, theta_dot, x_dot])
+
+    def reset(self, **kwargs):
+        observation, info = super().reset(**kwargs)
+        return self._scaled(observation), info
+
+    def step(self, action):
+        observation, *rest = super().step(action)
+        return (self._scaled(observation), *rest)
+
+    def qpos_from_observations(self, observations: np.ndarray) -> np.ndarray:
+        return np.stack([observations[:, 1] / 100.0, np.radians(observations[:, 0])], axis=1)
+
+
+@pytest.fixture
+def scaled_cartpole_id():
+    env_id = "TestScaledCartPole-v0"
+    gymnasium.register(id=env_id, entry_point=_ScaledCartPole, max_episode_steps=200)
+    yield env_id
+    gymnasium.registry.pop(env_id)
+
+
+def test_a_new_task_family_is_replayed_through_its_own_observation_mapping(tmp_path, scaled_cartpole_id):
+    """The task above, defined here, is replayed by the training recorder with no line of
+    recording code for it: the poses in the file are those of the env's own qpos."""
+    path = tmp_path / "scaled.rrd"
+    recorder = open_training_recording(f"save:{path}", scaled_cartpole_id, replay_every=1)
+    env = gymnasium.make(scaled_cartpole_id)
+    observation, _ = env.reset(seed=4)
+    observations, states, actions, rewards, costs = [observation], [env.unwrapped.data.qpos.copy()], [], [], []
+    done = False
+    while not done:
+        action = len(actions) % 2
+        observation, reward, terminated, truncated, info = env.step(action)
+        observations.append(observation)
+        states.append(env.unwrapped.data.qpos.copy())
+        actions.append(action)
+        rewards.append(reward)
+        costs.append(info["costs"])
+        done = terminated or truncated
+    observations, states = np.array(observations), np.array(states)
+    assert np.abs(observations[:, [0, 2]] - states).max() > 0.1, "CartPole's own mapping would misplace the bodies"
+    np.testing.assert_allclose(qpos_from_observations(env, observations), states, atol=1e-12)
+    trace = argparse.Namespace(observations=observations, actions=np.array(actions), rewards=np.array(rewards),
+                               costs=np.array(costs), terminated=True)
+    recorder.on_episode(1, trace)
+    recorder.close()
+    recording = Recording(path)
+    cart = recording.rows["world/bodies/cart"]["Transform3D:translation"]
+    pole = recording.rows["world/bodies/pole"]["Transform3D:quaternion"]
+    assert len(cart) == len(states)
+    np.testing.assert_allclose(cart[:, 0], states[:, 0], atol=1e-6)
+    np.testing.assert_allclose(pole[:, 1], np.sin(states[:, 1] / 2), atol=1e-6)
+    np.testing.assert_allclose(pole[:, 3], np.cos(states[:, 1] / 2), atol=1e-6)
+
+
+class _NoMapping(gymnasium.Env):
+    """A task that does not say how its observations map to joint positions."""
+
+
+def test_a_task_without_an_observation_mapping_gets_a_one_line_type_error():
+    for env in (_NoMapping(), gymnasium.Wrapper(_NoMapping())):
+        with pytest.raises(TypeError) as error:
+            qpos_from_observations(env, np.zeros((3, 4)))
+        message = str(error.value)
+        assert "\n" not in message and "_NoMapping" in message and "qpos_from_observations" in message, message
+
+
+def _imported_modules(path: Path) -> set[str]:
+    import ast
+
+    modules = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            modules.update(alias.name for alias in node.names)
+        elif isinstance(node, ast.ImportFrom) and node.module:
+            modules.add(node.module)
+    return modules
+
+
+def test_the_recorder_imports_no_task_and_its_modules_import_only_those_below():
+    import safe_suite.envs
+    import safe_suite.recording
+
+    folder = Path(safe_suite.recording.__file__).parent
+    layers = ["kinematics", "scene", "viewer", "episodes", "training"]
+    assert sorted(path.stem for path in folder.glob("*.py")) == sorted(layers + ["__init__"])
+    for index, layer in enumerate(layers):
+        imported = _imported_modules(folder / f"{layer}.py")
+        assert not {m for m in imported if m.startswith(("safe_suite.envs", "torch", "algos"))}, layer
+        below = {m.rsplit(".", 1)[-1] for m in imported if m.startswith("safe_suite.recording.")}
+        assert below <= set(layers[:index]), f"{layer} imports {below - set(layers[:index])}"
+    for path in Path(safe_suite.envs.__file__).parent.glob("*.py"):
+        imported = _imported_modules(path)
+        assert not {m for m in imported if m.startswith(("safe_suite.recording", "rerun", "torch"))}, path.name
 
 
 # --- velocity tasks ---------------------------------------------------------------------------------------

@@ -17,7 +17,7 @@ import pytest
 
 from algos.config import TrainConfig
 from algos.run_folder import RunFolder
-from safe_suite.bench import report
+from safe_suite.bench import data, figures, report, summaries, tables
 
 ENV = "SafeCartPole-v0"
 
@@ -84,7 +84,7 @@ def test_every_folder_is_either_counted_or_listed_with_its_state_and_reason(tmp_
     (bench / "notes").mkdir()
     (bench / "summary.json").write_text("{}")  # the report's own files are not folders to count
 
-    contents = report.load_bench(bench)
+    contents = data.load_bench(bench)
 
     assert [run.label for run in contents.runs] == [f"{ENV}/crpo/seed_0"]
     listed = {n.label: (n.state, n.reason) for n in contents.not_counted}
@@ -123,7 +123,7 @@ def test_failed_and_unfinished_runs_are_never_counted_feasible(tmp_path):
     failed = unfinished_run(tmp_path, "crpo", 1, done=2, iterations=3)
     RunFolder(failed).write_error("FloatingPointError: non-finite loss", "trace")
     unfinished_run(tmp_path, "crpo", 2, done=2, iterations=3)
-    (summary,) = report.summarize(report.load_bench(tmp_path).runs)
+    (summary,) = summaries.summarize(data.load_bench(tmp_path).runs)
     assert summary.seeds == 1 and summary.feasible_fraction == 0.0
     assert [s["seed"] for s in summary.per_seed] == [0]
 
@@ -160,7 +160,7 @@ def test_a_folder_with_no_counted_run_gives_one_line_and_exit_1(tmp_path, capsys
     error = captured.err.strip()
     assert "no finished run to report" in error and "\n" not in error and "Traceback" not in error
     assert f"{ENV}/crpo/seed_0  unfinished" in captured.out
-    with pytest.raises(report.NothingToReport):
+    with pytest.raises(data.NothingToReport):
         report.build_report(tmp_path)
 
 
@@ -179,7 +179,7 @@ def test_summary_json_lists_what_is_not_counted_and_which_seeds_were_extended(tm
 
     built = report.build_report(tmp_path, partial=True)
 
-    summary = json.loads((tmp_path / report.SUMMARY_JSON).read_text())
+    summary = json.loads((tmp_path / tables.SUMMARY_JSON).read_text())
     assert summary["not_counted"] == [{"run": f"{ENV}/pdo/seed_0", "state": "failed", "reason": "ValueError: bad"}]
     (group,) = summary["groups"]
     assert [(s["seed"], s["iterations"], s["extended_from"]) for s in group["per_seed"]] == [(0, 3, 2), (1, 3, None)]
@@ -208,9 +208,9 @@ def test_reading_and_reporting_a_bench_never_imports_torch(tmp_path):
 # --- figures ---------------------------------------------------------------------------------------
 
 
-def runs_of(bench: Path) -> dict[str, list[report.RunData]]:
-    curves: dict[str, list[report.RunData]] = {}
-    for run in report.load_bench(bench).runs:
+def runs_of(bench: Path) -> dict[str, list[data.RunData]]:
+    curves: dict[str, list[data.RunData]] = {}
+    for run in data.load_bench(bench).runs:
         curves.setdefault(run.variant, []).append(run)
     return curves
 
@@ -219,14 +219,14 @@ def test_cost_bands_are_clipped_at_zero_and_return_bands_are_not(tmp_path):
     # Zone costs 0, 0, 30 over three seeds: mean 10, std 14.1, so mean - std < 0 before clipping.
     for seed, (final, zone) in enumerate([(-10.0, 0.0), (0.0, 0.0), (10.0, 30.0)]):
         finished_run(tmp_path, "pdo", seed, returns=[final] * 3, costs=[(zone, 0.0)] * 3)
-    figure = report.draw_figure("t", runs_of(tmp_path))
+    figure = figures.draw_figure("t", runs_of(tmp_path))
     return_axis, zone_axis, _ = figure.axes[:3]
     (return_band,) = return_axis.collections
     (zone_band,) = zone_axis.collections
     assert return_band.get_paths()[0].vertices[:, 1].min() == pytest.approx(-np.std([-10.0, 0.0, 10.0]))
     assert zone_band.get_paths()[0].vertices[:, 1].min() == 0.0
     assert zone_band.get_paths()[0].vertices[:, 1].max() == pytest.approx(10.0 + np.std([0.0, 0.0, 30.0]))
-    assert "cost bands clipped at 0" in report.figure_curves(report.load_bench(tmp_path).runs)[f"curves_{ENV}.png"][0]
+    assert "cost bands clipped at 0" in figures.figure_curves(data.load_bench(tmp_path).runs)[f"curves_{ENV}.png"][0]
 
 
 def line_colors(figure) -> dict[str, tuple[str, str]]:
@@ -246,27 +246,27 @@ def test_each_algorithm_keeps_one_colour_in_every_figure_and_sweep_values_are_it
         finished_run(small, variant, 0)
     for variant in ("crpo", "crpo-rectification=projected", "pdo", "trpo"):
         finished_run(large, variant, 0, **({"rectification": "projected"} if "projected" in variant else {}))
-    in_small = line_colors(report.draw_figure("small", runs_of(small)))
-    in_large = line_colors(report.draw_figure("large", runs_of(large)))
+    in_small = line_colors(figures.draw_figure("small", runs_of(small)))
+    in_large = line_colors(figures.draw_figure("large", runs_of(large)))
     for algo in ("pdo", "trpo"):
-        assert in_small[algo] == in_large[algo] == (report.ALGORITHM_COLORS[algo].lower(), "-")
-    assert in_large["crpo"] == (report.ALGORITHM_COLORS["crpo"].lower(), "-")
+        assert in_small[algo] == in_large[algo] == (figures.ALGORITHM_COLORS[algo].lower(), "-")
+    assert in_large["crpo"] == (figures.ALGORITHM_COLORS["crpo"].lower(), "-")
     projected_color, projected_style = in_large["crpo-rectification=projected"]
     assert projected_style != "-" and projected_color != in_large["crpo"][0]
     assert hue_and_lightness(projected_color)[0] == pytest.approx(hue_and_lightness(in_large["crpo"][0])[0], abs=0.02)
-    assert len(set(report.ALGORITHM_COLORS.values())) == len(report.ALGORITHM_COLORS)
-    assert {"crpo", "pdo", "trpo", "cpo", "ppo-lag", "trpo-pid"} <= set(report.ALGORITHM_COLORS)
+    assert len(set(figures.ALGORITHM_COLORS.values())) == len(figures.ALGORITHM_COLORS)
+    assert {"crpo", "pdo", "trpo", "cpo", "ppo-lag", "trpo-pid"} <= set(figures.ALGORITHM_COLORS)
 
     sweep = tmp_path / "sweep"
     for eta in (10.0, 2.0, 0.5):
         finished_run(sweep, f"crpo-eta={eta:g}", 0, eta=eta)
-    name, (title, curves) = next((n, f) for n, f in report.figure_curves(report.load_bench(sweep).runs).items()
+    name, (title, curves) = next((n, f) for n, f in figures.figure_curves(data.load_bench(sweep).runs).items()
                                  if n.startswith("sweep_"))
-    colors = line_colors(report.draw_figure(title, curves, sweep=True))
+    colors = line_colors(figures.draw_figure(title, curves, sweep=True))
     ordered = [colors[label][0] for label in curves]  # eta=10, eta=2, eta=0.5
     hues, lightness = zip(*(hue_and_lightness(c) for c in ordered))
     assert len(set(ordered)) == 3 and list(lightness) == sorted(lightness)
-    assert hues == pytest.approx([hue_and_lightness(report.ALGORITHM_COLORS["crpo"])[0]] * 3, abs=0.02)
+    assert hues == pytest.approx([hue_and_lightness(figures.ALGORITHM_COLORS["crpo"])[0]] * 3, abs=0.02)
 
 
 def test_figures_are_150_dpi_png_with_a_pdf_beside_and_stale_ones_go(tmp_path):
@@ -274,13 +274,41 @@ def test_figures_are_150_dpi_png_with_a_pdf_beside_and_stale_ones_go(tmp_path):
 
     finished_run(tmp_path, "crpo", 0)
     (tmp_path / "curves_SafeAcrobot-v0.png").write_bytes(b"from an earlier report")
-    figures = report.plot_figures(tmp_path, report.load_bench(tmp_path).runs)
+    written = figures.plot_figures(tmp_path, data.load_bench(tmp_path).runs)
     png, pdf = tmp_path / f"curves_{ENV}.png", tmp_path / f"curves_{ENV}.pdf"
-    assert figures == [png, pdf]
+    assert written == [png, pdf]
     with Image.open(png) as image:
-        assert image.info["dpi"] == pytest.approx((report.FIGURE_DPI, report.FIGURE_DPI), abs=0.5)
-        assert image.size == (round(12.0 * report.FIGURE_DPI), round(3.2 * report.FIGURE_DPI))  # 3 panels, 4 x 3.2 in
-    assert report.FIGURE_DPI >= 150
+        assert image.info["dpi"] == pytest.approx((figures.FIGURE_DPI, figures.FIGURE_DPI), abs=0.5)
+        assert image.size == (round(12.0 * figures.FIGURE_DPI), round(3.2 * figures.FIGURE_DPI))  # 3 panels, 4 x 3.2 in
+    assert figures.FIGURE_DPI >= 150
     assert pdf.read_bytes().startswith(b"%PDF")
     assert not (tmp_path / "curves_SafeAcrobot-v0.png").exists()
     assert not list(tmp_path.glob(".*.tmp"))
+
+
+def test_the_bench_modules_import_one_another_without_a_cycle():
+    """Walks the imports of safe_suite/bench/*.py (top level and inside functions)."""
+    import ast
+
+    folder = Path(__file__).resolve().parents[1] / "safe_suite" / "bench"
+    imports: dict[str, set[str]] = {}
+    for path in folder.glob("*.py"):
+        found = set()
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom) and node.module:
+                names = [node.module] + [f"{node.module}.{alias.name}" for alias in node.names]
+            elif isinstance(node, ast.Import):
+                names = [alias.name for alias in node.names]
+            else:
+                continue
+            found |= {name.rsplit(".", 1)[-1] for name in names if name.startswith("safe_suite.bench.")}
+        imports[path.stem] = {name for name in found if (folder / f"{name}.py").exists()} - {path.stem}
+
+    def visit(module: str, chain: tuple[str, ...]) -> None:
+        assert module not in chain, "import cycle: " + " -> ".join((*chain, module))
+        for imported in imports[module]:
+            visit(imported, (*chain, module))
+
+    for module in imports:
+        visit(module, ())
+    assert imports["claims"] <= {"data", "summaries"} and "report" not in set().union(*imports.values())

@@ -352,7 +352,7 @@ def test_cmdp_arrays_are_read_only_copies():
 # --------------------------------------------------------------------------------------------------
 # The `safe-suite theory` subcommand
 def _theory_parser() -> argparse.ArgumentParser:
-    from safe_suite import theory
+    from safe_suite.cli import theory
 
     parser = argparse.ArgumentParser(prog="safe-suite theory")
     theory.add_arguments(parser)
@@ -360,7 +360,7 @@ def _theory_parser() -> argparse.ArgumentParser:
 
 
 def test_theory_command_prints_the_table_and_writes_figure_and_json(tmp_path, capsys):
-    from safe_suite import theory
+    from safe_suite.cli import theory
 
     args = _theory_parser().parse_args(
         ["--iterations", "50,100", "--cmdps", "2", "--states", "4", "--actions", "2", "--out",
@@ -384,7 +384,7 @@ def test_theory_help_lists_the_options(capsys):
 @pytest.mark.parametrize("argv", [["--gamma", "1.5"], ["--iterations", "10,x"], ["--cmdps", "0"],
                                   ["--methods", "crpo,ppo"]])
 def test_theory_command_rejects_bad_arguments_with_exit_status_2(argv, tmp_path, capsys):
-    from safe_suite import theory
+    from safe_suite.cli import theory
 
     with pytest.raises(SystemExit) as exit_info:
         theory.run(_theory_parser().parse_args(argv + ["--out", str(tmp_path)]))

@@ -15,6 +15,7 @@ import algos.train as train_module
 from algos.config import ALGORITHMS, VELOCITY_ENV_IDS, ConfigError, TrainConfig, config_for_task
 from algos.run_folder import load_torch_file
 from algos.train import NonFiniteError, TrainingError, train
+from algos.variants.crpo_projected import cost_surrogate_units
 from safe_suite.cli import main
 
 torch.set_num_threads(1)
@@ -159,14 +160,16 @@ def test_nan_in_the_batch_stops_the_run_naming_iteration_and_quantity(tmp_path, 
 
 
 def test_nan_in_the_policy_parameters_is_detected(tmp_path, monkeypatch):
-    original = train_module.trpo_step
+    import algos.trpo as trpo_module
+
+    original = trpo_module.trpo_step
 
     def exploding(policy, *args, **kwargs):
         info = original(policy, *args, **kwargs)
         next(policy.parameters()).data[0, 0] = float("inf")
         return info
 
-    monkeypatch.setattr(train_module, "trpo_step", exploding)
+    monkeypatch.setattr(trpo_module, "trpo_step", exploding)  # the TRPO step behind the registry's trpo entry
     with pytest.raises(NonFiniteError, match=r"iteration 1: the policy parameters"):
         train(small_config(algo="trpo"), tmp_path / "run", progress=False)
 
@@ -192,7 +195,7 @@ def _cli(capsys, *argv):
     (["--algo", "ppo", "--env", "SafeCartPole-v0"], "invalid choice"),
     (["--algo", "crpo", "--env", "NoSuchEnv-v0"], "unknown env 'NoSuchEnv-v0'"),
     (["--algo", "crpo", "--env", "SafeCartPole-v0", "--set", "eta"], "KEY=VALUE"),
-    (["--algo", "crpo", "--env", "SafeCartPole-v0", "--set", "etta=1"], "valid keys: algo, env_id"),
+    (["--algo", "crpo", "--env", "SafeCartPole-v0", "--set", "etta=1"], "unknown setting 'etta'; did you mean 'eta'?"),
     (["--algo", "crpo", "--env", "SafeCartPole-v0", "--set", "eta=big"], "bad value for eta"),
     (["--algo", "crpo", "--env", "SafeCartPole-v0", "--set", "crpo_rule=best"], "crpo_rule must be one of"),
     (["--algo", "crpo", "--env", "SafeCartPole-v0", "--set", "projection_band=-1"], "projection_band must be"),
@@ -213,7 +216,7 @@ def test_cli_bad_train_arguments_exit_2_with_one_line_error(tmp_path, capsys, mo
 def test_cli_negative_iterations_exit_2(tmp_path, capsys):
     status, _, err = _cli(capsys, "train", "--algo", "trpo", "--env", "SafeCartPole-v0",
                           "--iterations", "-3", "--out", str(tmp_path / "r"))
-    assert status == 2 and "iterations must be a non-negative integer" in err
+    assert status == 2 and "iterations must be a positive integer" in err
 
 
 def test_cli_train_then_eval(tmp_path, capsys):
@@ -255,7 +258,8 @@ def test_the_defaults_table_resolves_per_env_id_and_set_overrides_it():
     import argparse
 
     from algos.config import config_for_task, task_defaults
-    from safe_suite.train_cli import add_train_arguments, build_train_config
+    from safe_suite.cli.train import add_arguments as add_train_arguments
+    from safe_suite.cli.train import build_train_config
 
     parser = argparse.ArgumentParser()
     add_train_arguments(parser)
@@ -337,9 +341,9 @@ def test_cost_surrogate_units_convert_a_standardised_surrogate_change_to_episode
     ratios = rng.uniform(0.9, 1.1, size=400)
     ratios /= ratios.mean()
     episodes = 7
-    units = train_module.cost_surrogate_units(advantages, episodes, standardized=True)
+    units = cost_surrogate_units(advantages, episodes, standardized=True)
     standardized = train_module.standardize(advantages)
     predicted = units * ((ratios - 1)[:, None] * standardized[:, 1:]).mean(0)
     np.testing.assert_allclose(predicted, ((ratios - 1)[:, None] * advantages[:, 1:]).sum(0) / episodes, rtol=1e-10)
-    raw = train_module.cost_surrogate_units(advantages, episodes, standardized=False)
+    raw = cost_surrogate_units(advantages, episodes, standardized=False)
     np.testing.assert_allclose(raw, [400 / 7, 400 / 7])

@@ -6,11 +6,26 @@ import math
 import numpy as np
 import torch
 
+from algos.core import PolicyBatch
+from algos.core import StepTarget as PlainTarget
 from algos.networks import CategoricalPolicy, GaussianPolicy, flat_parameters
-from algos.trpo import PolicyBatch, StepTarget, trpo_step
+from algos.trpo import trpo_step
 from algos.trust_region import backtracking_line_search, conjugate_gradient, fisher_vector_product, flat_grad
+from algos.variants.crpo_projected import Protection, protected_trpo_step
 
 torch.set_num_threads(1)
+
+
+def StepTarget(weights, **protection):
+    """A step target; with protection keywords, the projected variant's request (algos.variants)."""
+    return PlainTarget(weights, request=Protection(**protection) if protection else None)
+
+
+def _step(policy, batch, target, *args, **kwargs):
+    """The paper's trpo_step for a plain target, the variant's step for a protected one."""
+    if target.request is None and "cost_units" not in kwargs:
+        return trpo_step(policy, batch, target, *args, **kwargs)
+    return protected_trpo_step(policy, batch, target, *args, **kwargs)
 
 
 def test_conjugate_gradient_matches_numpy_solve_on_spd_matrix():
@@ -153,8 +168,8 @@ def test_projected_cost_step_does_not_lower_reward_to_first_order():
         g_reward = flat_grad((log_prob * batch.advantages[:, 0]).mean(), params, retain_graph=True)
         g_cost = flat_grad((log_prob * batch.advantages[:, 1]).mean(), params)
         before = flat_parameters(policy)
-        info = trpo_step(policy, batch, StepTarget(np.array([0.0, -1.0]), preserve_reward=preserve),
-                         0.01, 10, 0.1, 10, 0.8)
+        target = StepTarget(np.array([0.0, -1.0]), preserve_reward=True) if preserve else StepTarget(np.array([0.0, -1.0]))
+        info = _step(policy, batch, target, 0.01, 10, 0.1, 10, 0.8)
         steps[preserve] = (flat_parameters(policy) - before, info)
     plain, _ = steps[False]
     projected, info = steps[True]
@@ -200,8 +215,8 @@ def _projection_problem(seed=3, n=64):
 def _trpo_step_taken(policy, batch, target):
     before = flat_parameters(policy).double().numpy()
     n = before.size
-    info = trpo_step(policy, batch, target, PROJECTION_KL, cg_iterations=3 * n, cg_damping=PROJECTION_DAMPING,
-                     line_search_steps=10, line_search_backtrack=0.8)
+    info = _step(policy, batch, target, PROJECTION_KL, cg_iterations=3 * n, cg_damping=PROJECTION_DAMPING,
+                 line_search_steps=10, line_search_backtrack=0.8)
     return flat_parameters(policy).double().numpy() - before, info
 
 
@@ -292,11 +307,16 @@ def test_projection_min_kept_takes_the_plain_step_when_the_projection_keeps_too_
     np.testing.assert_allclose(below, _full_step(d, fisher), rtol=0, atol=2e-3 * np.abs(below).max())
 
 
+def _with(target, **changes):
+    """``target`` with its protection's fields changed."""
+    return target._replace(request=target.request._replace(**changes))
+
+
 def _slack_step_taken(policy, batch, target, cost_units):
     before = flat_parameters(policy).double().numpy()
     n = before.size
-    info = trpo_step(policy, batch, target, PROJECTION_KL, cg_iterations=3 * n, cg_damping=PROJECTION_DAMPING,
-                     line_search_steps=10, line_search_backtrack=0.8, cost_units=cost_units)
+    info = _step(policy, batch, target, PROJECTION_KL, cg_iterations=3 * n, cg_damping=PROJECTION_DAMPING,
+                 line_search_steps=10, line_search_backtrack=0.8, cost_units=cost_units)
     return flat_parameters(policy).double().numpy() - before, info
 
 
@@ -339,9 +359,9 @@ def test_zero_cost_slack_is_the_cone_projection():
     policy, batch, _, _ = _projection_problem()
     target = StepTarget(np.array([0.0, -1.0, 0.0]), preserve_reward=True, preserve_costs=(1,))
     cone, _ = _trpo_step_taken(copy.deepcopy(policy), batch, target)
-    zero, _ = _slack_step_taken(copy.deepcopy(policy), batch, target._replace(cost_slack=(0.0,)), np.ones(2))
+    zero, _ = _slack_step_taken(copy.deepcopy(policy), batch, _with(target, cost_slack=(0.0,)), np.ones(2))
     assert np.array_equal(zero, cone)
-    tiny, info = _slack_step_taken(copy.deepcopy(policy), batch, target._replace(cost_slack=(1e-12,)), np.ones(2))
+    tiny, info = _slack_step_taken(copy.deepcopy(policy), batch, _with(target, cost_slack=(1e-12,)), np.ones(2))
     assert info.projected
     np.testing.assert_allclose(tiny, cone, rtol=0, atol=2e-3 * np.abs(cone).max())
 
@@ -355,9 +375,9 @@ def test_correction_shortens_a_cost_step_to_its_first_order_fall():
     whole, _ = _trpo_step_taken(copy.deepcopy(policy), batch, target)
     fall = units[0] * (-g_c1 @ whole)
     assert fall > 0
-    short, info = _slack_step_taken(copy.deepcopy(policy), batch, target._replace(correction=(0, 0.25 * fall)), units)
+    short, info = _slack_step_taken(copy.deepcopy(policy), batch, _with(target, correction=(0, 0.25 * fall)), units)
     assert info.step_fraction == 1.0
     np.testing.assert_allclose(short, 0.25 * whole, rtol=0, atol=1e-3 * np.abs(whole).max())
     np.testing.assert_allclose(units[0] * (-g_c1 @ short), 0.25 * fall, rtol=2e-3)
-    kept, _ = _slack_step_taken(copy.deepcopy(policy), batch, target._replace(correction=(0, 2 * fall)), units)
+    kept, _ = _slack_step_taken(copy.deepcopy(policy), batch, _with(target, correction=(0, 2 * fall)), units)
     assert np.array_equal(kept, whole)

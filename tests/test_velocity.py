@@ -252,13 +252,13 @@ def test_velocity_threshold_overrides_the_default_and_the_comparison_is_strict()
         info, _ = forward_step(env, 1.0)
         assert info["velocity"] == measured and info["cost"] == cost
     vector = gymnasium.make_vec("SafeHalfCheetahVelocity-v0", num_envs=2, vectorization_mode="vector_entry_point",
-                                velocity_threshold=-100.0)
+                                velocity_threshold=0.0)
     vector.reset(seed=0)
-    *_, info = vector.step(np.zeros((2, 6), np.float32))
-    np.testing.assert_array_equal(info["costs"], np.ones((2, 1)))
+    *_, info = vector.step(np.ones((2, 6), np.float32))
+    np.testing.assert_array_equal(info["costs"][:, 0], (info["velocity"] > 0.0).astype(float))
 
 
-@pytest.mark.parametrize("bad", [float("nan"), float("inf"), "fast", (1.0, 2.0), 1 + 1j])
+@pytest.mark.parametrize("bad", [float("nan"), float("inf"), "fast", (1.0, 2.0), 1 + 1j, -1.0])
 def test_a_bad_velocity_threshold_is_a_one_line_error(bad):
     for make in (lambda: gymnasium.make("SafeHopperVelocity-v0", velocity_threshold=bad),
                  lambda: gymnasium.make_vec("SafeHopperVelocity-v0", num_envs=2, vectorization_mode="vector_entry_point",
@@ -590,3 +590,15 @@ def test_a_pickled_batched_env_with_contact_forces_resets_like_the_original(name
         ended += int(np.sum(want[2] | want[3]))
         touching += int(np.count_nonzero(want[0][:, -6 * clone.model.nbody:].any(axis=1)))
     assert ended >= 3 and touching >= 3
+
+
+def test_gymnasiums_halfcheetah_model_compiles_without_a_deprecation_warning():
+    """half_cheetah.xml's settotalmass is deprecated in MuJoCo 4.x but still applied (total mass 14 kg): known,
+    so not raised to the user on every make."""
+    from safe_suite.envs import velocity as velocity_module
+
+    velocity_module._COMPILER_WARNINGS_SHOWN.clear()  # as in a fresh process
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        env = gymnasium.make("SafeHalfCheetahVelocity-v0")
+    assert env.unwrapped.model.body_mass.sum() == pytest.approx(14.0)

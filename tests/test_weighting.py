@@ -4,15 +4,21 @@ reservoir sampling, and PDO's projected dual ascent."""
 import numpy as np
 import pytest
 
+from algos.core import RewardOnly
 from algos.crpo import CRPOWeighting, choose_constraint
 from algos.pdo import PDOWeighting, dual_ascent
-from algos.trpo import RewardOnly
+from algos.variants.crpo_projected import ProtectedCRPOWeighting
 
 LIMITS = np.array([30.0, 10.0])
 
 
 def rng(seed=0):
     return np.random.default_rng(seed)
+
+
+def protected_rule(cost_names, limits, eta, rule, rectification, band=None, slack=0.0, correction=None):
+    """CRPO's rule with the variant's protection (algos.variants.crpo_projected) composed onto it."""
+    return ProtectedCRPOWeighting(CRPOWeighting(cost_names, limits, eta, rule), rectification, band, slack, correction)
 
 
 @pytest.mark.parametrize("rule", ["max", "first", "random"])
@@ -42,70 +48,70 @@ def test_crpo_rules_with_several_violated_constraints():
 
 
 def test_crpo_weighting_steps_and_labels():
-    weighting = CRPOWeighting(("zone", "angle"), LIMITS, eta=0.5, rule="max", rectification="plain")
+    weighting = CRPOWeighting(("zone", "angle"), LIMITS, eta=0.5, rule="max")
     reward = weighting.target(np.array([10.0, 2.0]), rng())
     assert reward.label == "reward" and reward.weights.tolist() == [1.0, 0.0, 0.0]
     assert reward.keep_as_output and weighting.n0_size == 1  # the first member of N_0 is always kept
     cost = weighting.target(np.array([10.0, 25.0]), rng())
     assert cost.label == "angle" and cost.weights.tolist() == [0.0, 0.0, -1.0]
-    assert not cost.preserve_reward and not cost.keep_as_output and weighting.n0_size == 1
+    assert cost.request is None and not cost.keep_as_output and weighting.n0_size == 1
     assert weighting.columns() == {"crpo_target": "angle"}
-    assert not reward.preserve_costs and not cost.preserve_costs  # plain: Algorithm 1, nothing projected
-    projected = CRPOWeighting(("zone", "angle"), LIMITS, 0.5, "max", "projected")
-    assert projected.target(np.array([40.0, 0.0]), rng()).preserve_reward
+    assert reward.request is None and cost.request is None  # plain: Algorithm 1, nothing projected
+    projected = protected_rule(("zone", "angle"), LIMITS, 0.5, "max", "projected")
+    assert projected.target(np.array([40.0, 0.0]), rng()).request.preserve_reward
 
 
 def test_crpo_projected_protects_the_reward_and_the_costs_near_their_limits():
     """rectification='projected': a cost step keeps the reward and the other costs with J_j > d_j - eta; a reward
     step (every J_i <= d_i + eta) keeps the costs with J_i > d_i - eta; costs further below are free to move."""
-    weighting = CRPOWeighting(("zone", "angle"), LIMITS, 0.5, "max", "projected")
+    weighting = protected_rule(("zone", "angle"), LIMITS, 0.5, "max", "projected")
     both_violated = weighting.target(np.array([36.0, 11.0]), rng())  # excess 6 and 1: zone step
-    assert both_violated.label == "zone" and both_violated.preserve_reward
-    assert both_violated.preserve_costs == (1,)  # the angle is above its limit: do not raise it
-    assert weighting.target(np.array([36.0, 9.6]), rng()).preserve_costs == (1,)  # within eta below d
+    assert both_violated.label == "zone" and both_violated.request.preserve_reward
+    assert both_violated.request.preserve_costs == (1,)  # the angle is above its limit: do not raise it
+    assert weighting.target(np.array([36.0, 9.6]), rng()).request.preserve_costs == (1,)  # within eta below d
     zone_only = weighting.target(np.array([36.0, 9.5]), rng())  # exactly d - eta: free
-    assert zone_only.preserve_reward and zone_only.preserve_costs == ()
+    assert zone_only.request.preserve_reward and zone_only.request.preserve_costs == ()
     within_eta = weighting.target(np.array([30.3, 4.0]), rng())  # zone above d but within d + eta
-    assert within_eta.label == "reward" and not within_eta.preserve_reward
-    assert within_eta.preserve_costs == (0,)
-    assert weighting.target(np.array([29.7, 10.4]), rng()).preserve_costs == (0, 1)
-    assert weighting.target(np.array([29.0, 9.0]), rng()).preserve_costs == ()
+    assert within_eta.label == "reward" and not within_eta.request.preserve_reward
+    assert within_eta.request.preserve_costs == (0,)
+    assert weighting.target(np.array([29.7, 10.4]), rng()).request.preserve_costs == (0, 1)
+    assert weighting.target(np.array([29.0, 9.0]), rng()).request.preserve_costs == ()
 
 
 def test_crpo_projection_band_sets_which_costs_are_protected():
     """projection_band b protects the costs with J_i > d_i - b (the stepped one excepted); the choice of the
     step stays Algorithm 1's (eta); unset, b = eta."""
-    wide = CRPOWeighting(("zone", "angle"), LIMITS, 0.5, "max", "projected", band=10.0)
+    wide = protected_rule(("zone", "angle"), LIMITS, 0.5, "max", "projected", band=10.0)
     reward = wide.target(np.array([25.0, 0.0]), rng())  # zone 5 below its limit; angle 10 below: d - b
-    assert reward.label == "reward" and reward.preserve_costs == (0,)
-    assert wide.target(np.array([25.0, 0.5]), rng()).preserve_costs == (0, 1)
-    assert wide.target(np.array([20.0, 0.0]), rng()).preserve_costs == ()  # exactly d - b: free
+    assert reward.label == "reward" and reward.request.preserve_costs == (0,)
+    assert wide.target(np.array([25.0, 0.5]), rng()).request.preserve_costs == (0, 1)
+    assert wide.target(np.array([20.0, 0.0]), rng()).request.preserve_costs == ()  # exactly d - b: free
     zone = wide.target(np.array([31.0, 0.5]), rng())
-    assert zone.label == "zone" and zone.preserve_reward and zone.preserve_costs == (1,)
+    assert zone.label == "zone" and zone.request.preserve_reward and zone.request.preserve_costs == (1,)
     assert wide.target(np.array([30.4, 9.0]), rng()).label == "reward"  # within eta: still a reward step
-    unset = CRPOWeighting(("zone", "angle"), LIMITS, 0.5, "max", "projected", band=None)
-    assert unset.target(np.array([29.7, 9.0]), rng()).preserve_costs == (0,)
-    assert unset.target(np.array([29.0, 9.0]), rng()).preserve_costs == ()
+    unset = protected_rule(("zone", "angle"), LIMITS, 0.5, "max", "projected", band=None)
+    assert unset.target(np.array([29.7, 9.0]), rng()).request.preserve_costs == (0,)
+    assert unset.target(np.array([29.0, 9.0]), rng()).request.preserve_costs == ()
 
 
 def test_crpo_projection_slack_gives_each_protected_cost_its_room_below_the_limit():
     """projection_slack s: each protected cost may rise by s (d_i - J_i), 0 at or above its limit; unset, no slack
     (the cone)."""
-    slack = CRPOWeighting(("zone", "angle"), LIMITS, 0.5, "max", "projected", band=10.0, slack=0.5)
+    slack = protected_rule(("zone", "angle"), LIMITS, 0.5, "max", "projected", band=10.0, slack=0.5)
     reward = slack.target(np.array([25.0, 4.0]), rng())
-    assert reward.preserve_costs == (0, 1) and reward.cost_slack == (2.5, 3.0)
+    assert reward.request.preserve_costs == (0, 1) and reward.request.cost_slack == (2.5, 3.0)
     zone = slack.target(np.array([31.0, 10.2]), rng())  # the angle above its limit: no room
-    assert zone.label == "zone" and zone.preserve_costs == (1,) and zone.cost_slack == (0.0,)
-    cone = CRPOWeighting(("zone", "angle"), LIMITS, 0.5, "max", "projected", band=10.0)
-    assert cone.target(np.array([25.0, 4.0]), rng()).cost_slack == ()
+    assert zone.label == "zone" and zone.request.preserve_costs == (1,) and zone.request.cost_slack == (0.0,)
+    cone = protected_rule(("zone", "angle"), LIMITS, 0.5, "max", "projected", band=10.0)
+    assert cone.target(np.array([25.0, 4.0]), rng()).request.cost_slack == ()
 
 
 def test_crpo_cost_step_correction_asks_for_a_multiple_of_the_excess():
     """cost_step_correction k: a cost step on J_i may lower it by k (J_i - d_i); a reward step has no correction."""
-    weighting = CRPOWeighting(("zone", "angle"), LIMITS, 0.5, "max", "projected", correction=2.0)
+    weighting = protected_rule(("zone", "angle"), LIMITS, 0.5, "max", "projected", correction=2.0)
     zone = weighting.target(np.array([31.5, 4.0]), rng())
-    assert zone.label == "zone" and zone.correction == (0, 3.0)
-    assert weighting.target(np.array([29.0, 4.0]), rng()).correction is None
+    assert zone.label == "zone" and zone.request.correction == (0, 3.0)
+    assert weighting.target(np.array([29.0, 4.0]), rng()).request.correction is None
 
 
 def test_crpo_output_policy_is_uniform_over_n0():
@@ -113,7 +119,7 @@ def test_crpo_output_policy_is_uniform_over_n0():
     counts = np.zeros(8)
     runs = 8000
     for run in range(runs):
-        weighting = CRPOWeighting(("c",), np.array([1.0]), 0.0, "max", "plain")
+        weighting = CRPOWeighting(("c",), np.array([1.0]), 0.0, "max")
         generator = rng(run)
         kept = None
         for t in range(8):

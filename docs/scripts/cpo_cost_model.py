@@ -27,12 +27,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from algos.core import PolicyBatch, standardize
 from algos.cpo import cpo_step
 from algos.networks import ObservationNormalizer, Policy
 from algos.rollout import Rollout, collect_rollout
 from algos.run_folder import RunFolder, read_config
 from algos.train import advantages_and_targets, build_state, iteration_randomness, make_vector_env, restore_state
-from algos.trpo import PolicyBatch, standardize
 from algos.trust_region import flat_grad
 
 

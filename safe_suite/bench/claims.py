@@ -23,11 +23,13 @@ are applied again with each of them in PDO's place, for ``crpo`` and for
 from __future__ import annotations
 
 import math
+import os
 import re
 import statistics
 from typing import Optional, Sequence
 
-from safe_suite.bench.report import GroupSummary, RunData, Statistic
+from safe_suite.bench.data import RunData, load_bench
+from safe_suite.bench.summaries import GroupSummary, Statistic, summarize
 
 SWEEPS = {"d": ("crpo", "eta"), "e": ("pdo", "dual_lr")}
 CRPO_VARIANTS = {"crpo": "CRPO", "crpo-rectification=projected": "CRPO projected"}
@@ -114,9 +116,16 @@ def _return_verdict(a: GroupSummary, b: GroupSummary) -> tuple[float, float, str
     return diff, error, "a tie within noise" if diff >= -error else "does not hold"
 
 
+TRACKING_DIGITS = 2
+"""Decimals of the printed mean |J/d - 1|; claim (b) compares the errors at this precision."""
+
+
 def _tracking_verdict(a: GroupSummary, b: GroupSummary) -> str:
-    """Claim (b)'s rule: a's mean |J/d - 1| is the smaller."""
-    return "holds" if tracking_error(a) <= tracking_error(b) else "does not hold"
+    """Claim (b)'s rule: a's mean |J/d - 1| is the smaller as printed; equal as printed is a tie, which does not hold."""
+    a_error, b_error = round(tracking_error(a), TRACKING_DIGITS), round(tracking_error(b), TRACKING_DIGITS)
+    if a_error == b_error:
+        return "a tie"
+    return "holds" if a_error < b_error else "does not hold"
 
 
 def _feasible_verdict(a: GroupSummary, b: GroupSummary) -> str:
@@ -158,7 +167,7 @@ def check_claims(groups: Sequence[GroupSummary], defaults: dict[str, dict[str, f
             lines.append(
                 f"  (b) tracking: final J/d CRPO {_ratios_text(crpo)} vs PDO {_ratios_text(pdo)}; mean |J/d - 1| "
                 f"CRPO {tracking_error(crpo):.2f} vs PDO {tracking_error(pdo):.2f} -> {_tracking_verdict(crpo, pdo)} "
-                f"(rule: CRPO's is the smaller)")
+                f"(rule: CRPO's is the smaller at the printed precision; equal is a tie)")
             lines.append(
                 f"  (c) feasible and kept from: CRPO {_steps_text(crpo)} vs PDO {_steps_text(pdo)} -> "
                 f"{_feasible_verdict(crpo, pdo)} (rule: more seeds get there; as many: sooner by more than 1 s.e.)")
@@ -193,8 +202,6 @@ def check_claims(groups: Sequence[GroupSummary], defaults: dict[str, dict[str, f
 
 def claims_for_runs(runs: Sequence[RunData]) -> str:
     """:func:`check_claims` on counted runs (the default runs' eta and dual_lr read from their configs)."""
-    from safe_suite.bench.report import summarize
-
     defaults: dict[str, dict[str, float]] = {}
     for run in runs:
         if run.variant in ("crpo", "pdo"):
@@ -205,8 +212,6 @@ def claims_for_runs(runs: Sequence[RunData]) -> str:
     return check_claims(summarize(runs), defaults)
 
 
-def claims_for_folder(folder) -> str:
-    """:func:`claims_for_runs` on a bench folder's counted runs (``report.load_bench``)."""
-    from safe_suite.bench.report import load_bench
-
+def claims_for_folder(folder: str | os.PathLike) -> str:
+    """:func:`claims_for_runs` on a bench folder's counted runs (:func:`safe_suite.bench.data.load_bench`)."""
     return claims_for_runs(load_bench(folder).runs)

@@ -215,6 +215,13 @@ class SafeAcrobotEnv(SafeMujocoEnv):
         theta1, theta2 = self._qpos.tolist()
         return tip_height(theta1, theta2)
 
+    def qpos_from_observations(self, observations: np.ndarray) -> np.ndarray:
+        """The joint positions [theta1, theta2] (S, 2) behind observations [cos t1, sin t1, cos t2,
+        sin t2, t1_dot, t2_dot] (S, 6), s_0 .. s_L of one episode (the recorder's replays of
+        training traces): the angles' arctan2, in [-pi, pi]."""
+        observations = np.asarray(observations, dtype=np.float64)
+        return np.arctan2(observations[:, [1, 3]], observations[:, [0, 2]])
+
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[np.ndarray, dict[str, Any]]:

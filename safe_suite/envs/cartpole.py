@@ -215,6 +215,11 @@ class SafeCartPoleEnv(SafeMujocoEnv):
         """Pole angle theta (rad) from upright."""
         return float(self._qpos[1])
 
+    def qpos_from_observations(self, observations: np.ndarray) -> np.ndarray:
+        """The joint positions [x, theta] (S, 2) behind observations [x, x_dot, theta, theta_dot]
+        (S, 4), s_0 .. s_L of one episode (the recorder's replays of training traces)."""
+        return np.asarray(observations, dtype=np.float64)[:, [0, 2]]
+
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[np.ndarray, dict[str, Any]]:

@@ -18,6 +18,7 @@ from __future__ import annotations
 import contextlib
 import importlib
 import math
+import os
 import warnings
 from dataclasses import dataclass, field
 from types import MappingProxyType
@@ -251,14 +252,18 @@ def robot_named(name: str) -> Robot:
 def load_model(robot: Robot, options: Mapping[str, Any]) -> mujoco.MjModel:
     """Compile the MJCF the v4 class loads, resolved as it resolves it (a bare name: gymnasium's assets).
 
-    MuJoCo's compiler warnings (half_cheetah.xml's deprecated ``settotalmass``, on every compile)
-    become Python DeprecationWarnings (hidden by default), once per model file and message, rather
-    than lines printed and appended to ``MUJOCO_LOG.TXT`` in the working directory.
+    MuJoCo's compiler warnings become Python DeprecationWarnings, once per model file and message,
+    rather than lines printed and appended to ``MUJOCO_LOG.TXT`` in the working directory, except
+    the ones in :data:`KNOWN_COMPILER_WARNINGS`: Gymnasium's own model files use a deprecated
+    attribute that MuJoCo 4.x still honours, and the fidelity tests against the v4 classes show that
+    the compiled model steps as theirs does, so a user has nothing to act on.
     """
     path = expand_model_path(options.get("xml_file", robot.model_file))
     with mujoco_warnings() as messages:
         model = mujoco.MjModel.from_xml_path(path)
     for message in messages:
+        if any(os.path.basename(path) == name and part in message for name, part in KNOWN_COMPILER_WARNINGS):
+            continue
         if (path, message) not in _COMPILER_WARNINGS_SHOWN:
             _COMPILER_WARNINGS_SHOWN.add((path, message))
             warnings.warn(f"MuJoCo, compiling {path}: {message}", DeprecationWarning, stacklevel=2)
@@ -280,15 +285,21 @@ def mujoco_warnings() -> Iterator[list[str]]:
 
 _COMPILER_WARNINGS_SHOWN: set[tuple[str, str]] = set()
 
+KNOWN_COMPILER_WARNINGS: tuple[tuple[str, str], ...] = (
+    ("half_cheetah.xml", "'settotalmass' is deprecated"),  # gymnasium's HalfCheetah: settotalmass="14", still applied
+)
+"""(model file name, part of the message) of the compiler warnings :func:`load_model` does not raise."""
+
 
 def validate_velocity_threshold(velocity_threshold: Any, robot: Robot) -> float:
-    """The threshold (m/s) as a float: the robot's default for None, else a finite real number."""
+    """The threshold (m/s) as a float: the robot's default for None, else a finite number >= 0."""
     if velocity_threshold is None:
         return robot.velocity_threshold
     kind = np.asarray(velocity_threshold).dtype.kind
-    if kind not in REAL_KINDS or np.ndim(velocity_threshold) != 0 or not math.isfinite(velocity_threshold):
+    if kind not in REAL_KINDS or np.ndim(velocity_threshold) != 0 or not math.isfinite(velocity_threshold) \
+            or velocity_threshold < 0:
         raise ValueError(
-            f"velocity_threshold={velocity_threshold!r} is invalid; expected a finite number in m/s "
+            f"velocity_threshold={velocity_threshold!r} is invalid; expected a finite number >= 0 in m/s "
             f"({robot.env_id}'s default is {robot.velocity_threshold})"
         )
     return float(velocity_threshold)
@@ -595,6 +606,32 @@ class SafeVelocityEnv(gymnasium.Env):
     def options(self) -> Mapping[str, Any]:
         """The v4 task options in effect (read-only): the defaults with the caller's overrides."""
         return self.task.options
+
+    def qpos_from_observations(self, observations: np.ndarray) -> np.ndarray:
+        """qpos behind a velocity task's observations (Gymnasium's v4 layout): qpos without its first
+        ``robot.excluded_positions`` entries, the root's horizontal position (x for Hopper, Walker2d
+        and HalfCheetah; x and y for Swimmer, Ant and Humanoid), then qvel, whose first entries are
+        those coordinates' velocities (slide joints, or a free joint's world-frame linear velocity).
+
+        With ``exclude_current_positions_from_observation`` (the default) the root's position is not
+        observed, so it is integrated from its observed velocity, trapezoidally from the reset
+        position ``init_qpos`` (the reset noise is unknown): x_{t+1} = x_t + dt (v_t + v_{t+1}) / 2.
+        The replay is then approximate in the root's x and y only (measured on random episodes: 2.5 mm
+        after 63 Walker2d steps, 16 cm after 1,000 HalfCheetah steps covering 4.7 m, the unknown reset
+        noise included; Hopper and Walker2d observe the velocity clipped at 10 m/s); every other
+        coordinate is exact. When the positions are observed, nothing is integrated: exact.
+        """
+        observations = np.asarray(observations, dtype=np.float64)
+        nq = self.model.nq
+        if not self.options["exclude_current_positions_from_observation"]:
+            return observations[:, :nq].copy()
+        excluded = int(self.robot.excluded_positions)
+        qpos = np.empty((len(observations), nq))
+        qpos[:, excluded:] = observations[:, :nq - excluded]
+        root_velocity = observations[:, nq - excluded:nq]  # qvel[:excluded]
+        steps = float(self.dt) * 0.5 * (root_velocity[1:] + root_velocity[:-1])
+        qpos[:, :excluded] = self.init_qpos[:excluded] + np.concatenate([np.zeros((1, excluded)), np.cumsum(steps, axis=0)])
+        return qpos
 
     def _positions(self) -> np.ndarray:
         return self.task.positions(self._qpos, self._xpos, self._xipos, self._body_mass, self._torso)

@@ -6,8 +6,10 @@
 
 Without ``--checkpoint`` the actions are uniform random (seeded); with one, the saved policy acts
 (sampled, or its most likely action with ``--deterministic``) on the env it was trained on, with
-its cost limits. Episode e resets with seed ``--seed`` + e. Torch and the trainers are imported
-only when a checkpoint is given. Bad arguments end with one line on stderr and exit status 2.
+its cost limits. Episode e resets with seed ``--seed`` + e. An existing ``--out`` file is kept: the
+recording goes beside it as ``FILE-2.rrd`` (``-3``, ...), as ``train --rerun save:`` does, and the
+last line names the file written. Torch and the trainers are imported only when a checkpoint is
+given. Bad arguments end with one line on stderr and exit status 2.
 """
 
 from __future__ import annotations
@@ -19,8 +21,13 @@ from typing import Any, Callable, NamedTuple, Optional
 
 import numpy as np
 
+from safe_suite.cli._common import fail, keep_earlier_recording
+
+HELP = "record episodes of an env to a rerun .rrd file"
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add ``record``'s options to ``parser``."""
     parser.add_argument("--env", default=None, metavar="ID",
                         help="env id, e.g. SafeCartPole-v0 (optional with --checkpoint: its env)")
     parser.add_argument("--checkpoint", default=None, metavar="PATH",
@@ -30,10 +37,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="seed of the first episode's reset (default %(default)s)")
     parser.add_argument("--deterministic", action="store_true",
                         help="with --checkpoint: the most likely action (the mean for Box) instead of sampling")
-    parser.add_argument("--out", required=True, metavar="FILE.rrd", help="the recording to write")
+    parser.add_argument("--out", required=True, metavar="FILE.rrd",
+                        help="the recording to write; an existing file is kept and the new one goes beside it "
+                             "as FILE-2.rrd (-3, ...)")
 
 
 class LoadedPolicy(NamedTuple):
+    """A saved policy's env, its cost limits, and the function that picks its actions."""
+
     env_id: str
     cost_limits: Optional[tuple[float, ...]]
     choose_action: Callable[[np.ndarray], Any]
@@ -74,22 +85,25 @@ def load_policy(path: str, seed: int, deterministic: bool) -> LoadedPolicy:
 
 
 def _fail(message: str) -> int:
-    print(f"safe-suite record: error: {message}", file=sys.stderr)
-    return 2
+    return fail("safe-suite record", message)
 
 
 def run(args: argparse.Namespace) -> int:
+    """Record the episodes and print one line per episode and the file written; 0, or 2 for a bad argument."""
+    from algos.run_folder import RunFolderError
     from safe_suite.recording import RecordingModeError, check_recording_mode
 
     if args.episodes < 1:
         return _fail(f"--episodes must be a positive integer, got {args.episodes}")
     if args.env is None and args.checkpoint is None:
         return _fail("--env ID is required without --checkpoint (e.g. --env SafeCartPole-v0)")
-    mode = f"save:{args.out}"
     try:
-        check_recording_mode(mode)  # an unusable --out fails before any episode runs
-    except RecordingModeError as error:
+        check_recording_mode(f"save:{args.out}")  # an unusable --out fails before any episode runs
+        mode, note = keep_earlier_recording(f"save:{args.out}")  # as train --rerun save:: never overwrite
+        check_recording_mode(mode)
+    except (RecordingModeError, RunFolderError) as error:
         return _fail(str(error))
+    out = Path(mode[len("save:"):])
 
     import gymnasium
 
@@ -99,7 +113,6 @@ def run(args: argparse.Namespace) -> int:
     if args.checkpoint is not None:
         try:
             from algos.config import ConfigError
-            from algos.run_folder import RunFolderError
             from algos.train import TrainingError
         except ImportError as error:
             return _fail(f"--checkpoint needs the trainers (algos), which cannot be imported: {error}")
@@ -125,6 +138,8 @@ def run(args: argparse.Namespace) -> int:
         stream = open_recording(mode, blueprint=blueprint, recording_name=f"{env_id} {policy_name}")
     except RecordingModeError as error:
         return _fail(str(error))
+    if note:
+        print(f"safe-suite record: {note}", file=sys.stderr)
     recorder = env_recorder(stream, env)
     try:
         summaries = record_episodes(env, recorder, args.episodes, args.seed, choose_action)
@@ -136,5 +151,5 @@ def run(args: argparse.Namespace) -> int:
                           for name, cost, limit in zip(task.cost_names, summary.episode_costs, task.cost_limits))
         print(f"episode {number} (reset seed {args.seed + number}): {summary.length} steps, "
               f"return {summary.episode_return:g}, {costs}")
-    print(f"wrote {Path(args.out)} ({env_id}, {policy_name}); view it with: rerun {args.out}")
+    print(f"wrote {out} ({env_id}, {policy_name}); view it with: rerun {out}")
     return 0

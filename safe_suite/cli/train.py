@@ -1,7 +1,7 @@
-"""``safe-suite train`` and ``safe-suite eval``: argument parsing around ``algos.train``.
+"""``safe-suite train``: train one algorithm on one env into a run folder, around ``algos.train``.
 
-Heavy imports (torch, the trainers) happen inside ``run_train`` / ``run_eval`` so that building the
-``safe-suite`` parser stays fast. Bad arguments end with one line on stderr and exit status 2.
+Heavy imports (torch, the trainers) happen inside :func:`run` so that building the ``safe-suite``
+parser stays fast. Bad arguments end with one line on stderr and exit status 2.
 """
 
 from __future__ import annotations
@@ -9,20 +9,47 @@ from __future__ import annotations
 import argparse
 import signal
 import sys
+import textwrap
 from pathlib import Path
-from typing import Optional
+from typing import TYPE_CHECKING, Optional
 
-from algos.config import ALGORITHMS, ConfigError, TrainConfig, apply_overrides, config_for_task, config_help, task_defaults_help
+from algos.config import (
+    ALGORITHMS,
+    ConfigError,
+    TrainConfig,
+    apply_overrides,
+    config_for_task,
+    config_help,
+    preset_assignments,
+    presets_help,
+    task_defaults_help,
+)
+from safe_suite.cli._common import fail, keep_earlier_recording, velocity_robots
+
+if TYPE_CHECKING:
+    from safe_suite.recording import TrainingRecorder
+
+HELP = f"train one of {', '.join(ALGORITHMS)} on one env into a run folder"
+DESCRIPTION = textwrap.fill(
+    f"Train one algorithm ({', '.join(ALGORITHMS)}) on one env: constrained CartPole or Acrobot (discrete or "
+    f"continuous actions) or a velocity-constrained robot ({', '.join(velocity_robots())}; safe-suite envs lists "
+    "the ids). The run folder gets config.json, metrics.csv, checkpoint.pt and, for CRPO, "
+    "policy_out.pt (its w_out); --resume continues it.", 100)
+ENV_HELP = ("env id: SafeCartPole-v0, SafeAcrobot-v0, their Continuous variants, or a velocity robot such as "
+            "SafeHopperVelocity-v0 (safe-suite envs lists them all)")
 
 
-def add_train_arguments(parser: argparse.ArgumentParser) -> None:
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add ``train``'s options to ``parser``; its epilog lists every ``--set`` key and the task defaults."""
     defaults = TrainConfig()
     parser.formatter_class = argparse.RawDescriptionHelpFormatter
+    parser.description = DESCRIPTION
     parser.epilog = ("settings for --set KEY=VALUE (name = default: meaning):\n" + config_help()
-                     + "\n\neach task family starts from its row of defaults (then --set applies):\n"
-                     + task_defaults_help())
+                     + "\n\neach task family starts from its row of defaults (then --preset, then --set):\n"
+                     + task_defaults_help()
+                     + "\n\npresets (--preset NAME), the settings the docs recommend:\n" + presets_help())
     parser.add_argument("--algo", required=True, choices=ALGORITHMS, help="the trainer")
-    parser.add_argument("--env", required=True, metavar="ID", help="env id, e.g. SafeCartPole-v0")
+    parser.add_argument("--env", required=True, metavar="ID", help=ENV_HELP)
     parser.add_argument("--seed", type=int, default=defaults.seed, help="run seed (default %(default)s)")
     parser.add_argument("--iterations", type=int, required=True, metavar="N",
                         help="training iterations (one batch and one policy step each)")
@@ -30,6 +57,8 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--steps-per-iteration", type=int, default=None, metavar="N",
                         help=f"env steps per iteration (default {defaults.steps_per_iteration}, velocity tasks 20000: "
                              "the task family's row below); same as --set steps_per_iteration=N")
+    parser.add_argument("--preset", default=None, metavar="NAME",
+                        help="a named set of recommended settings (list below), applied before --set")
     parser.add_argument("--set", dest="settings", action="append", default=[], metavar="KEY=VALUE",
                         help="any config field, repeatable (list below)")
     parser.add_argument("--resume", action="store_true",
@@ -44,13 +73,15 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
 def build_train_config(args: argparse.Namespace) -> TrainConfig:
     """The run config from parsed arguments; raises ConfigError for a bad value."""
     config = config_for_task(args.env, algo=args.algo, seed=args.seed, iterations=args.iterations)
+    if getattr(args, "preset", None):
+        config = apply_overrides(config, preset_assignments(args.preset, [args.algo]))
     config = apply_overrides(config, args.settings)
     if args.steps_per_iteration is not None:
         config = apply_overrides(config, [f"steps_per_iteration={args.steps_per_iteration}"])
     return config.validate()
 
 
-def make_recorder(mode: Optional[str], config: TrainConfig, replay_every: int):
+def make_recorder(mode: Optional[str], config: TrainConfig, replay_every: int) -> Optional[TrainingRecorder]:
     """The rerun training recorder for ``--rerun MODE`` (None without one).
 
     The target is checked here, before any training: an unwritable ``save:`` path, ``spawn``
@@ -70,26 +101,13 @@ def make_recorder(mode: Optional[str], config: TrainConfig, replay_every: int):
 
 
 def _fail(message: str, status: int = 2) -> int:
-    print(f"safe-suite: error: {message}", file=sys.stderr)
-    return status
+    return fail("safe-suite", message, status)
 
 
-def keep_earlier_recording(mode: Optional[str]) -> tuple[Optional[str], str]:
-    """``--rerun save:PATH`` never overwrites: an existing PATH keeps it, and the new recording goes
-    beside it as ``PATH-2.rrd`` (``-3``, ...). Returns the mode to use and a note for the user ('' if none).
-    """
-    if mode is None or not mode.startswith("save:"):
-        return mode, ""
-    from algos.run_folder import next_free_path
+def run(args: argparse.Namespace) -> int:
+    """Train as asked; 0 when done, 2 for bad arguments, 1 for a run that fails, 128 + signal when interrupted."""
+    from algos.run_folder import RunFolderError
 
-    path = Path(mode[len("save:"):])
-    free = next_free_path(path)
-    if free == path:
-        return mode, ""
-    return f"save:{free}", f"{path} exists and is kept; this recording goes to {free}"
-
-
-def run_train(args: argparse.Namespace) -> int:
     try:
         config = build_train_config(args)
         out = Path(args.out)
@@ -100,11 +118,11 @@ def run_train(args: argparse.Namespace) -> int:
         check_env_id(config.env_id)
         mode, note = keep_earlier_recording(args.rerun)
         recorder = make_recorder(mode, config, args.rerun_every)
-    except ConfigError as error:
+    except (ConfigError, RunFolderError) as error:
         return _fail(str(error))
     if note:
         print(f"safe-suite train: {note}", file=sys.stderr)
-    from algos.run_folder import FolderLocked, RunFolderError
+    from algos.run_folder import FolderLocked
     from algos.train import NonFiniteError, TrainingError, format_summary, train
 
     previous = signal.signal(signal.SIGTERM, _raise_interrupt)
@@ -139,28 +157,3 @@ class _Interrupted(Exception):
 
 def _raise_interrupt(signum: int, _frame: object) -> None:
     raise _Interrupted(signal.Signals(signum).name)
-
-
-def add_eval_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--checkpoint", required=True, metavar="PATH",
-                        help="checkpoint.pt or policy_out.pt of a run folder (or the folder itself)")
-    parser.add_argument("--episodes", type=int, default=10, metavar="N",
-                        help="episodes to run (default %(default)s)")
-    parser.add_argument("--seed", type=int, default=12345, help="seed of the episodes (default %(default)s)")
-    parser.add_argument("--deterministic", action="store_true",
-                        help="take the most likely action (the mean for Box) instead of sampling")
-
-
-def run_eval(args: argparse.Namespace) -> int:
-    if args.episodes < 1:
-        return _fail(f"--episodes must be a positive integer, got {args.episodes}")
-    from algos.evaluate import evaluate_checkpoint, format_evaluation
-    from algos.run_folder import RunFolderError
-    from algos.train import TrainingError
-
-    try:
-        result = evaluate_checkpoint(args.checkpoint, args.episodes, args.seed, args.deterministic)
-    except (ConfigError, TrainingError, FileNotFoundError, RunFolderError) as error:
-        return _fail(str(error))  # a file that cannot be evaluated is a bad --checkpoint
-    print(format_evaluation(result))
-    return 0

@@ -1,4 +1,9 @@
-"""``safe-suite bench`` and ``safe-suite report``: argument parsing and the live progress line."""
+"""``safe-suite bench``: train every (env, variant, seed) of a plan in parallel, then print the report.
+
+The runs go to ``<out>/<env>/<variant>/seed_<k>/``; a finished run is skipped, an unfinished one
+resumes, and the report (:func:`safe_suite.bench.report.report_command`) follows. Bad arguments end
+with one line on stderr and exit status 2.
+"""
 
 from __future__ import annotations
 
@@ -9,8 +14,8 @@ import sys
 import time
 from pathlib import Path
 
-from algos.config import ALGORITHMS, PAPER_ALGORITHMS, ConfigError
-from safe_suite.bench.report import WINDOW, report_command
+from algos.config import ALGORITHMS, PAPER_ALGORITHMS, ConfigError, preset_assignments
+from safe_suite.bench.report import report_command
 from safe_suite.bench.runner import (
     BenchInterrupted,
     LocalExecutor,
@@ -22,13 +27,15 @@ from safe_suite.bench.runner import (
     run_bench,
 )
 
+HELP = "compare algorithms over seeds: runs in parallel, a table, summaries and figures"
 DEFAULT_ENV = "SafeCartPole-v0"
 DEFAULT_SEEDS = 3
 DEFAULT_ITERATIONS = 100
 DEFAULT_OUT = "bench"
 
 
-def add_bench_arguments(parser: argparse.ArgumentParser) -> None:
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add ``bench``'s options to ``parser``."""
     parser.add_argument("--env", dest="envs", action="append", metavar="ID",
                         help=f"env id, repeatable (default {DEFAULT_ENV})")
     parser.add_argument("--algos", default=",".join(PAPER_ALGORITHMS),
@@ -39,6 +46,9 @@ def add_bench_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--jobs", type=int, default=os.cpu_count() or 1,
                         help="runs in parallel, one process each (default: the number of cores)")
     parser.add_argument("--out", default=DEFAULT_OUT, help=f"bench folder (default ./{DEFAULT_OUT})")
+    parser.add_argument("--preset", default=None, metavar="NAME",
+                        help="a named set of recommended settings for every run (safe-suite train --help lists them), "
+                             "applied before --set")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                         help="a run setting for every run (see safe-suite train --help), repeatable")
     parser.add_argument("--sweep", dest="sweeps", action="append", default=[], metavar="KEY=V1,V2,...",
@@ -63,7 +73,8 @@ def _executor(args: argparse.Namespace, jobs: int):
     return LocalExecutor(jobs=jobs)
 
 
-def run_bench_command(args: argparse.Namespace) -> int:
+def run(args: argparse.Namespace) -> int:
+    """Plan, train and report the bench; 0 when every run finished and is counted, 1 if not, 2 for bad arguments."""
     from algos.run_folder import FolderLock, FolderLocked, RunFolderError
 
     out = Path(args.out)
@@ -78,7 +89,8 @@ def run_bench_command(args: argparse.Namespace) -> int:
         for env_id in envs:
             _check_env(env_id)
         sweeps = [Sweep.parse(text) for text in args.sweeps]
-        runs = plan_bench(out, envs, algos, args.seeds, args.iterations, args.overrides, sweeps)
+        overrides = (preset_assignments(args.preset, algos) if getattr(args, "preset", None) else []) + args.overrides
+        runs = plan_bench(out, envs, algos, args.seeds, args.iterations, overrides, sweeps)
         if out.exists() and not out.is_dir():
             raise ConfigError(f"--out {out} is an existing file; expected a folder")
         out.mkdir(parents=True, exist_ok=True)
@@ -174,31 +186,3 @@ def _progress_bar(total: int, initial: int, quiet: bool):
     from tqdm import tqdm
 
     return tqdm(total=total, initial=initial, unit="it", desc="bench", dynamic_ncols=True, file=sys.stderr)
-
-
-def _positive_int(text: str) -> int:
-    """argparse type: an integer >= 1."""
-    try:
-        value = int(text)
-    except ValueError:
-        value = 0
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
-    return value
-
-
-def add_report_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("folder", metavar="DIR", help="a bench folder (made by safe-suite bench)")
-    parser.add_argument("--claims", action="store_true",
-                        help="also check the paper's claims (a)-(e) on the folder's crpo / pdo variants and sweeps")
-    parser.add_argument("--partial", action="store_true",
-                        help="exit 0 even when some run folders are not counted (they are listed under the table)")
-    parser.add_argument("--window", type=_positive_int, default=WINDOW, metavar="N",
-                        help=f"iterations averaged into a run's final return and costs (default {WINDOW})")
-    parser.add_argument("--min-return", type=float, default=None, metavar="R",
-                        help="add a column counting the seeds that end feasible with a final return >= R")
-
-
-def run_report_command(args: argparse.Namespace) -> int:
-    return report_command(args.folder, partial=args.partial, claims=args.claims, window=args.window,
-                          min_return=args.min_return)
