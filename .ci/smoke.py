@@ -136,7 +136,7 @@ def main() -> int:
     if RESULTS[-1][1]:
         import safe_suite
 
-        for env_id in safe_suite.ENV_IDS:
+        for env_id in safe_suite.ALL_ENV_IDS:
             step(f"make and make_vec {env_id}", check_env, env_id)
     step("safe-suite --help", check_help, work)
     step("train crpo SafeCartPole-v0, 1 iteration", check_train, work, "cartpole_crpo", "--env", "SafeCartPole-v0")

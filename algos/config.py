@@ -123,6 +123,23 @@ def presets_help() -> str:
                      + ", ".join(f"{k}={v}" for k, v in p.settings.items()) + f"; {p.summary}" for p in PRESETS)
 
 
+def _navigation_ids() -> tuple[str, ...]:
+    return tuple(f"Safe{robot}{task}{level}-v0" for robot in ("Point", "Car", "Racecar", "Doggo", "Ant")
+                 for task in ("Goal", "Button", "Push", "Circle") for level in (0, 1, 2))
+
+
+TASK_DEFAULTS = TASK_DEFAULTS + (
+    TaskDefaults(
+        "navigation", _navigation_ids(),
+        {"steps_per_iteration": 20_000, "hidden_sizes": (64, 64), "gae_lambda": 0.95, "critic_lr": 1e-3,
+         "critic_epochs": 10, "critic_minibatch": 128, "cg_iterations": 15, "eta": 2.0, "dual_lr": 0.05},
+        "OmniSafe 0.5's on-policy defaults, which are the same for its navigation and velocity tasks "
+        "(configs/on-policy/*.yaml: 20,000 steps per epoch, (64, 64) actor and critics, GAE lambda 0.95, critic lr "
+        "1e-3, 10 critic passes of minibatch 128, CG 15 iterations, cost limit 25); eta and PDO's dual step as the "
+        "velocity row's, not yet measured on these tasks"),
+)
+
+
 def task_defaults(env_id: str) -> Optional[TaskDefaults]:
     """The defaults row of ``env_id``'s family (a ``module:`` prefix is ignored), or None for other ids."""
     bare = env_id.split(":")[-1]

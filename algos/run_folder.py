@@ -180,7 +180,7 @@ def check_suite_env_id(env_id: str, source: str) -> str:
     import safe_suite
 
     bare = env_id[len("safe_suite:"):] if env_id.startswith("safe_suite:") else env_id
-    if bare not in safe_suite.ENV_IDS:
+    if bare not in safe_suite.ALL_ENV_IDS:
         raise ConfigError(f"{source} names env {env_id!r}, which safe_suite does not register; "
                           f"expected one of {', '.join(safe_suite.ENV_IDS)}")
     return env_id

@@ -166,8 +166,9 @@ def check_env_id(env_id: str) -> str:
     import safe_suite
 
     bare = env_id.split(":")[-1]
-    expected = f"expected one of {', '.join(safe_suite.ENV_IDS)}"
-    if bare in safe_suite.ENV_IDS and env_id in (bare, f"safe_suite:{bare}"):
+    expected = (f"expected one of {', '.join(safe_suite.ENV_IDS)} or a navigation id such as SafePointGoal1-v0 "
+                f"(safe-suite envs lists them all)")
+    if bare in safe_suite.ALL_ENV_IDS and env_id in (bare, f"safe_suite:{bare}"):
         return env_id
     if ":" in env_id:
         module = env_id.split(":")[0]
@@ -574,7 +575,7 @@ def format_summary(result: TrainResult) -> str:
     lines = []
     m = result.last_metrics
     if m:
-        costs = ", ".join(f"cost {name} {float(m[f'cost_{name}']):.1f} (limit {limit:g})"
+        costs = ", ".join(f"cost{'' if name == 'cost' else ' ' + name} {float(m[f'cost_{name}']):.1f} (limit {limit:g})"
                           for name, limit in zip(result.cost_names, result.cost_limits))
         lines.append(f"iteration {m['iteration']}: return {float(m['return']):.1f}, {costs}")
     total = result.seconds

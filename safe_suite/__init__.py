@@ -19,6 +19,11 @@ SafeHumanoidVelocity-v0      Box(-.4, .4, (17,)) <= 1000     velocity
 
 The velocity ids are Gymnasium's Hopper-v4 ... Humanoid-v4 with Safety-Gymnasium's v1 velocity
 cost (``safe_suite/envs/velocity.py`` holds the table of robots).
+
+The 60 navigation ids ``Safe{Point,Car,Racecar,Doggo,Ant}{Goal,Button,Push,Circle}{0,1,2}-v0``
+(``NAVIGATION_IDS``) are Safety-Gymnasium 1.0.0's Safe Navigation tasks
+(``safe_suite/envs/navigation/``): Box actions, <= 1000 steps (Circle 500), one cost ``cost`` by
+default (``constraint="terms"``: the level's cost terms).
 """
 
 import os
@@ -93,3 +98,25 @@ for _id, _robot in _VELOCITY_REGISTRATIONS:
             max_episode_steps=1000,
             kwargs={"robot": _robot},
         )
+
+# Safety-Gymnasium's Safe Navigation tasks: one env class, the robot, task and level named by the id
+# (rows of safe_suite/envs/navigation/levels.py); a flat list, importing nothing heavy.
+_NAVIGATION_ROBOTS = ("Point", "Car", "Racecar", "Doggo", "Ant")
+_NAVIGATION_TASKS = (("Goal", 1000), ("Button", 1000), ("Push", 1000), ("Circle", 500))
+NAVIGATION_IDS = tuple(f"Safe{_robot}{_task}{_level}-v0" for _robot in _NAVIGATION_ROBOTS
+                       for _task, _ in _NAVIGATION_TASKS for _level in (0, 1, 2))
+ALL_ENV_IDS = ENV_IDS + NAVIGATION_IDS
+"""Every registered id: ENV_IDS (the classic and velocity tasks) and the navigation tasks."""
+
+for _robot in _NAVIGATION_ROBOTS:
+    for _task, _steps in _NAVIGATION_TASKS:
+        for _level in (0, 1, 2):
+            _id = f"Safe{_robot}{_task}{_level}-v0"
+            if _id not in registry:
+                register(
+                    id=_id,
+                    entry_point="safe_suite.envs.navigation.env:SafeNavigationEnv",
+                    vector_entry_point="safe_suite.envs.navigation.vector:make_navigation_vector",
+                    max_episode_steps=_steps,
+                    kwargs={"robot": _robot, "task": _task, "level": _level},
+                )

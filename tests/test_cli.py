@@ -76,12 +76,12 @@ def test_envs_lists_every_id_with_its_action_space_episode_limit_costs_and_limit
     lines = out.strip().splitlines()
     assert lines[0].split()[:2] == ["id", "actions"] and set(lines[1]) <= {"-", " "}
     rows = {line.split()[0]: line for line in lines[2:]}
-    assert list(rows) == list(safe_suite.ENV_IDS)
+    assert list(rows) == list(safe_suite.ALL_ENV_IDS)
     status, out, _ = _exit_status(capsys, "envs", "--json")
     assert status == 0
     listed = {row["id"]: row for row in json.loads(out)}
-    assert list(listed) == list(safe_suite.ENV_IDS)
-    for env_id in safe_suite.ENV_IDS:
+    assert list(listed) == list(safe_suite.ALL_ENV_IDS)
+    for env_id in safe_suite.ALL_ENV_IDS:
         env = gymnasium.make(env_id)
         task, limit, space = env.unwrapped, env.spec.max_episode_steps, env.action_space
         env.close()
@@ -95,6 +95,7 @@ def test_envs_lists_every_id_with_its_action_space_episode_limit_costs_and_limit
         assert listed[env_id]["actions"].startswith(kind) and listed[env_id]["actions"] in cells
     assert listed["SafeHopperVelocity-v0"]["actions"] == "Box(-1, 1, (3,))"
     assert listed["SafeCartPole-v0"]["actions"] == "Discrete(2)"
+    assert listed["SafePointGoal1-v0"]["cost_names"] == ["cost"] and listed["SafePointGoal1-v0"]["episode_limit"] == 1000
 
 
 def test_record_out_keeps_an_existing_recording_and_names_the_file_written(tmp_path, capsys):

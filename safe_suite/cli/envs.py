@@ -45,7 +45,7 @@ def env_rows() -> list[dict[str, Any]]:
     import safe_suite
 
     rows = []
-    for env_id in safe_suite.ENV_IDS:
+    for env_id in safe_suite.ALL_ENV_IDS:
         env = gymnasium.make(env_id)
         try:
             task = env.unwrapped

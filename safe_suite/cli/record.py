@@ -127,7 +127,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         env = gymnasium.make(env_id, **({} if cost_limits is None else {"cost_limits": cost_limits}))
     except gymnasium.error.Error:
-        return _fail(f"unknown env {env_id!r}; expected one of {', '.join(safe_suite.ENV_IDS)}")
+        return _fail(f"unknown env {env_id!r}; expected one of {', '.join(safe_suite.ENV_IDS)} or a navigation id "
+                     f"such as SafePointGoal1-v0 (safe-suite envs lists them all)")
 
     from safe_suite.recording import default_blueprint, env_recorder, open_recording, record_episodes
 
@@ -147,7 +148,7 @@ def run(args: argparse.Namespace) -> int:
         recorder.close()
         env.close()
     for number, summary in enumerate(summaries):
-        costs = ", ".join(f"cost {name} {cost:g} (limit {limit:g})"
+        costs = ", ".join(f"cost{'' if name == 'cost' else ' ' + name} {cost:g} (limit {limit:g})"
                           for name, cost, limit in zip(task.cost_names, summary.episode_costs, task.cost_limits))
         print(f"episode {number} (reset seed {args.seed + number}): {summary.length} steps, "
               f"return {summary.episode_return:g}, {costs}")

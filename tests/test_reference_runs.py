@@ -1,0 +1,26 @@
+"""The committed reference runs (docs/reference/<task>/<algo>/seed_<k>/) reproduce from their config.json.
+
+The suite re-runs the first 2 iterations of each (a 10M-step run's 20,000-step iterations take a few
+seconds each); ``python -m algos.reproduce docs/reference/*/*/seed_* --iterations 5`` checks 5.
+"""
+
+from pathlib import Path
+
+import pytest
+import torch
+
+from algos.reproduce import reproduce
+
+torch.set_num_threads(1)
+
+REFERENCE = Path(__file__).resolve().parents[1] / "docs" / "reference"
+RUNS = sorted(path.parent for path in REFERENCE.glob("*/*/seed_*/config.json"))
+
+
+def test_there_are_reference_runs():
+    assert RUNS
+
+
+@pytest.mark.parametrize("run", RUNS, ids=[str(run.relative_to(REFERENCE)) for run in RUNS])
+def test_a_reference_runs_first_iterations_reproduce_bit_for_bit(run):
+    assert reproduce(run, iterations=2) == []
