@@ -332,3 +332,12 @@ def test_a_reached_goal_is_re_drawn_as_safety_gymnasium_re_draws_it(path):
         if fixture["goal_met"][t]:
             return
     pytest.fail("no goal reached")
+
+
+@pytest.mark.parametrize("env_id", safe_suite.NAVIGATION_IDS)
+def test_gymnasiums_env_checker_passes(env_id):
+    from gymnasium.utils.env_checker import check_env
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # its notes on unbounded sensor spaces (Safety-Gymnasium's own bounds)
+        check_env(gymnasium.make(env_id).unwrapped, skip_render_check=True)

@@ -34,7 +34,7 @@ from algos.core import PolicyBatch, StepContext, StepInfo, StepTarget
 from algos.cpo import solve_cpo_step
 from algos.crpo import CRPOWeighting
 from algos.networks import Policy
-from algos.trpo import TrustRegionProblem
+from algos.trpo import TRPOStep, TrustRegionProblem
 from algos.trust_region import MatVec, conjugate_gradient
 
 
@@ -239,17 +239,9 @@ def protected_trpo_step(policy: Policy, batch: PolicyBatch, target: StepTarget, 
     return problem.line_search(full_step, max_kl, line_search_steps, line_search_backtrack, projected)
 
 
-class ProtectedTRPOStep:
-    """:func:`protected_trpo_step` as a :class:`algos.core.PolicyStep` (CRPO's variants)."""
-
-    def __init__(self, policy: Policy, max_kl: float, cg_iterations: int, cg_damping: float,
-                 line_search_steps: int, line_search_backtrack: float, fvp_subsample: int = 1,
-                 standardizes_cost_advantages: bool = True):
-        self.policy = policy
-        self.max_kl, self.cg_iterations, self.cg_damping = max_kl, cg_iterations, cg_damping
-        self.line_search_steps, self.line_search_backtrack = line_search_steps, line_search_backtrack
-        self.fvp_subsample = fvp_subsample
-        self.standardizes_cost_advantages = standardizes_cost_advantages
+class ProtectedTRPOStep(TRPOStep):
+    """:func:`protected_trpo_step` as a :class:`algos.core.PolicyStep` (CRPO's variants): the TRPO step's
+    settings and state, another direction."""
 
     def step(self, batch: PolicyBatch, target: StepTarget, context: StepContext) -> StepInfo:
         protection = target.request
@@ -260,12 +252,3 @@ class ProtectedTRPOStep:
         return protected_trpo_step(self.policy, batch, target, self.max_kl, self.cg_iterations, self.cg_damping,
                                    self.line_search_steps, self.line_search_backtrack, self.fvp_subsample,
                                    cost_units)
-
-    def columns(self) -> dict[str, float | str]:
-        return {}
-
-    def state_dict(self) -> Optional[dict]:
-        return None
-
-    def load_state_dict(self, state: Optional[dict]) -> None:
-        pass

@@ -14,6 +14,7 @@ from typing import Optional, Sequence
 import numpy as np
 
 from safe_suite.envs.navigation.levels import Level
+from safe_suite.envs.navigation.objects import sigwall_locations
 
 Box = tuple[float, float, float, float]
 Placements = dict[str, tuple[Optional[Sequence[Box]], float]]
@@ -28,11 +29,7 @@ def placements_of(level: Level) -> Placements:
     (``BaseTask._build_placements_dict`` / ``_placements_dict_from_object``)."""
     placements: Placements = {"agent": (level.agent_placements, level.agent_keepout)}
     for kind in level.obstacles:
-        locations = kind.locations
-        if kind.name == "sigwalls":
-            from safe_suite.envs.navigation.objects import sigwall_locations
-
-            locations = sigwall_locations(kind)
+        locations = sigwall_locations(kind) if kind.name == "sigwalls" else kind.locations
         for i, name in enumerate(kind.object_names()):
             if i < len(locations):
                 x, y = locations[i]

@@ -8,7 +8,8 @@ overrides, the lidar range and the episode length.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+import dataclasses
+from dataclasses import dataclass
 from typing import Optional
 
 from safe_suite.envs.navigation.objects import (
@@ -57,11 +58,6 @@ class Level:
             if kind.name == name:
                 return kind
         return None
-
-
-@dataclass(frozen=True)
-class TaskLevels:
-    rows: dict = field(default_factory=dict)
 
 
 def _goal(level: int) -> Level:
@@ -122,5 +118,5 @@ def task_level(task: str, level: int, robot: str) -> Level:
     if robot == "Car" and row.object("push_box") is not None:
         objects = tuple(kind.with_fields(size=0.125, keepout=0.125, density=0.0005) if kind.name == "push_box" else kind
                         for kind in row.objects)
-        row = Level(**{**row.__dict__, "objects": objects})
+        row = dataclasses.replace(row, objects=objects)
     return row
