@@ -22,6 +22,59 @@ from typing import Optional, Sequence
 from algos.run_folder import CONFIG, METRICS, read_config
 
 IGNORED_COLUMNS = ("wall_time",)
+FINGERPRINT_FILE = "arithmetic.json"
+"""Beside a folder of stored runs: the :func:`arithmetic_fingerprint` of the machine that trained them."""
+
+
+def arithmetic_fingerprint() -> str:
+    """sha256 of a few float32 torch results the trainers depend on (matrix products of the batch sizes a
+    run uses, tanh, a backward pass, one Adam step), on one thread.
+
+    Two machines whose CPUs take different kernel paths (vector widths, fused multiply-adds) round these
+    differently, and then a run's numbers differ from the first iteration on: bit-for-bit reproduction
+    holds between machines with the same fingerprint (measured: this suite's runs on two 2-core VMs of
+    the same kind differed from each other)."""
+    import hashlib
+
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        generator = torch.Generator().manual_seed(0)
+        digest = hashlib.sha256()
+        layer = torch.nn.Linear(11, 64)
+        with torch.no_grad():
+            for parameter in layer.parameters():
+                parameter.copy_(torch.randn(parameter.shape, generator=generator))
+        optimizer = torch.optim.Adam(layer.parameters(), lr=1e-3)
+        for rows in (1, 7, 64, 128, 200, 4000, 20000):
+            inputs = torch.randn(rows, 11, generator=generator)
+            output = torch.tanh(layer(inputs))
+            loss = output.pow(2).mean()
+            optimizer.zero_grad()
+            loss.backward()
+            optimizer.step()
+            digest.update(output.detach().numpy().tobytes())
+            digest.update(layer.weight.detach().numpy().tobytes())
+        return digest.hexdigest()
+    finally:
+        torch.set_num_threads(threads)
+
+
+def same_arithmetic(folder: str | Path) -> Optional[str]:
+    """None when this machine's :func:`arithmetic_fingerprint` is the one stored in ``folder``'s
+    ``arithmetic.json``; else the reason bit-for-bit reproduction cannot be expected here."""
+    import json
+
+    path = Path(folder) / FINGERPRINT_FILE
+    if not path.is_file():
+        return None
+    stored = json.loads(path.read_text())["sha256"]
+    if stored == arithmetic_fingerprint():
+        return None
+    return (f"the runs in {folder} were trained on a machine whose float32 arithmetic differs from this one's "
+            f"({FINGERPRINT_FILE}): their numbers reproduce bit for bit only on such a machine")
 
 
 def read_metrics_rows(path: Path) -> list[dict[str, str]]:

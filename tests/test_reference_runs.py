@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from algos.reproduce import reproduce
+from algos.reproduce import reproduce, same_arithmetic
 
 torch.set_num_threads(1)
 
@@ -23,4 +23,7 @@ def test_there_are_reference_runs():
 
 @pytest.mark.parametrize("run", RUNS, ids=[str(run.relative_to(REFERENCE)) for run in RUNS])
 def test_a_reference_runs_first_iterations_reproduce_bit_for_bit(run):
+    reason = same_arithmetic(REFERENCE)
+    if reason:
+        pytest.skip(reason)
     assert reproduce(run, iterations=2) == []

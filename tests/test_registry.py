@@ -14,7 +14,7 @@ import algos.config as config_module
 import algos.registry as registry
 from algos.config import ALGORITHMS, SETTINGS_GROUPS, ConfigError, TrainConfig, apply_overrides, config_for_task
 from algos.core import RewardOnly
-from algos.reproduce import compare_rows, read_metrics_rows, reproduce
+from algos.reproduce import compare_rows, read_metrics_rows, reproduce, same_arithmetic
 from algos.train import format_summary, train
 from algos.trpo import TRPOStep
 
@@ -27,11 +27,14 @@ UNCHANGED = ROOT / "tests" / "fixtures" / "unchanged"
 # --- the numbers did not change ------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("run", sorted(p.name for p in UNCHANGED.iterdir()))
+@pytest.mark.parametrize("run", sorted(p.name for p in UNCHANGED.iterdir() if p.is_dir()))
 def test_runs_recorded_before_the_refactor_reproduce_bit_for_bit(run):
     """Each fixture is a 3-iteration run of one algorithm or variant, trained by `safe-suite bench` on the
     code before the registry and the variants' module existed; re-running its config.json gives the same
-    metrics.csv text in every column but wall_time."""
+    metrics.csv text in every column but wall_time (on a machine with the recording machine's arithmetic)."""
+    reason = same_arithmetic(UNCHANGED)
+    if reason:
+        pytest.skip(reason)
     assert reproduce(UNCHANGED / run) == []
 
 
