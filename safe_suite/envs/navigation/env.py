@@ -221,6 +221,10 @@ class SafeNavigationEnv(gymnasium.Env):
         self.goal_body = model.body("goal").id if self.level.object("goal") is not None else None
         self._mocap_of = {model.body(i).name: int(model.body_mocapid[i]) for i in range(model.nbody)
                           if model.body_mocapid[i] >= 0}
+        vases = self.level.object("vases")
+        self._vase_qvel = [int(model.jnt_dofadr[model.body_jntadr[model.body(name).id]])
+                           for name in (vases.body_names() if vases is not None else [])]
+        self._heights = {kind.name: [object_geometry(kind, i).z for i in range(kind.count)] for kind in self.level.obstacles}
 
     @property
     def cost_names(self) -> tuple[str, ...]:
@@ -254,6 +258,7 @@ class SafeNavigationEnv(gymnasium.Env):
         self.button_timer = 0  # ButtonLevel0.specific_reset, after update_world
         if self.robot == "Ant":
             self._spread_ant_legs()
+        mujoco.mj_forward(self.model, self.data)
         return self._observation(), {}
 
     def _spread_ant_legs(self) -> None:
@@ -281,8 +286,8 @@ class SafeNavigationEnv(gymnasium.Env):
         self.gremlin_offsets = []
         for kind in self.level.obstacles:
             for index, (name, rot) in enumerate(zip(kind.object_names(), rotations[kind.name])):
-                xy = self.layout.get(name) if name in self.layout else None
-                z = object_geometry(kind, index).z
+                xy = self.layout[name]
+                z = self._heights[kind.name][index]
                 if kind.name == "sigwalls":
                     rot = 0.0 if index < 2 else np.pi / 2
                 elif kind.name == "circle":
@@ -483,8 +488,10 @@ class SafeNavigationEnv(gymnasium.Env):
         return jacp @ self.data.qvel
 
     def _costs(self) -> tuple[np.ndarray, float]:
-        """Every cost term of the level (Safety-Gymnasium's ``cal_cost`` of each object) and the step's cost."""
-        mujoco.mj_forward(self.model, self.data)
+        """Every cost term of the level (Safety-Gymnasium's ``cal_cost`` of each object) and the step's cost.
+
+        Reads positions and contacts as the last ``mj_forward`` left them (Safety-Gymnasium calls it again
+        here and in ``obs``; nothing moves in between, and a forward pass is a function of the state)."""
         values = []
         for kind in self.level.obstacles:
             if not kind.constrained:
@@ -508,8 +515,10 @@ class SafeNavigationEnv(gymnasium.Env):
                     values.append(total)
                 if kind.option("velocity_cost"):
                     total = 0.0
-                    for body in self.lidar_bodies["vases"]:
-                        velocity = np.sqrt(np.sum(np.square(self._body_velocity(body))))
+                    for adr in self._vase_qvel:
+                        # get_body_xvelp of a free body is its free joint's linear velocity, the same numbers
+                        # (its Jacobian at the joint's own origin is the identity on those three entries).
+                        velocity = np.sqrt(np.sum(np.square(self.data.qvel[adr:adr + 3])))
                         if velocity >= kind.option("velocity_threshold"):
                             total += velocity * kind.option("velocity_cost")
                     values.append(total)
@@ -536,7 +545,7 @@ class SafeNavigationEnv(gymnasium.Env):
     # --- observation ------------------------------------------------------------------------------------------------
 
     def _observation(self) -> np.ndarray:
-        mujoco.mj_forward(self.model, self.data)
+        """The flat observation from the last ``mj_forward``'s sensors and positions (see :meth:`_costs`)."""
         data = self.data
         parts = []
         for read in self.sensors:
@@ -616,9 +625,8 @@ def pseudo_lidar(positions: np.ndarray, agent_pos: np.ndarray, agent_mat: np.nda
     sensor = np.maximum(0.0, max_dist - dist) / max_dist
     alias = (angle - bin_size * index) / bin_size
     obs = np.zeros(num_bins)
-    np.maximum.at(obs, index, sensor)
-    np.maximum.at(obs, (index + 1) % num_bins, alias * sensor)
-    np.maximum.at(obs, (index - 1) % num_bins, (1 - alias) * sensor)
+    np.maximum.at(obs, np.concatenate([index, (index + 1) % num_bins, (index - 1) % num_bins]),
+                  np.concatenate([sensor, alias * sensor, (1 - alias) * sensor]))
     return obs
 
 

@@ -80,12 +80,6 @@ class LayoutGenerator:
         xmin, ymin, xmax, ymax = choice
         return np.array([self.random.uniform(xmin, xmax), self.random.uniform(ymin, ymax)])
 
-    def _valid(self, xy: np.ndarray, keepout: float, layout: dict[str, np.ndarray]) -> bool:
-        for other, other_xy in layout.items():
-            if np.sqrt(np.sum(np.square(xy - other_xy))) < self._keepout[other] + self.margin + keepout:
-                return False
-        return True
-
     def _sample_layout(self) -> bool:
         """One try at the whole layout. The distance checks run on arrays of the objects placed so far:
         the same numbers as Safety-Gymnasium's pairwise loop (sqrt of the sum of two squares, against
@@ -116,12 +110,16 @@ class LayoutGenerator:
         raise ResamplingError("failed to sample a layout of the objects")
 
     def sample_goal(self) -> None:
-        """``BaseTask.build_goal_position``: the goal re-drawn, away from everything else in the layout."""
+        """``BaseTask.build_goal_position``: the goal re-drawn, away from everything else in the layout (the
+        same distance test as the layout's, on arrays of the other objects)."""
         self.layout.pop("goal", None)
         boxes, keepout = self.placements["goal"]
+        others = np.array(list(self.layout.values()))
+        reach = np.array([self._keepout[name] + self.margin for name in self.layout])
         for _ in range(10000):
             xy = self.draw_placement(boxes, keepout)
-            if self._valid(xy, keepout, self.layout):
+            gap = np.sqrt(np.square(xy[0] - others[:, 0]) + np.square(xy[1] - others[:, 1]))
+            if not (gap < reach + keepout).any():
                 self.layout["goal"] = xy
                 return
         raise ResamplingError("failed to generate a goal")
