@@ -35,11 +35,15 @@ def describe_space(space: Any) -> str:
         if low.size == 1 and high.size == 1:
             shape = "" if space.shape == (1,) else f", {space.shape}"
             return f"Box({_number(low[0])}, {_number(high[0])}{shape})"
+        if space.low.ndim == 1:  # per-dimension bounds (the Racecar's throttle and steering)
+            lows = ", ".join(_number(v) for v in space.low)
+            highs = ", ".join(_number(v) for v in space.high)
+            return f"Box([{lows}], [{highs}])"
     return str(space)
 
 
 def env_rows() -> list[dict[str, Any]]:
-    """One row per id of ``safe_suite.ENV_IDS``: id, action space, episode limit, cost names and default limits."""
+    """One row per id of ``safe_suite.ALL_ENV_IDS``: id, action space, episode limit, cost names and default limits."""
     import gymnasium
 
     import safe_suite
