@@ -160,8 +160,8 @@ def test_rollouts_equal_safety_gymnasiums_world_compiled_by_this_mujoco(path):
     stem = path.stem.split("_seed")[0]
     xml = (FIXTURES / f"world_{stem}.xml").read_text()
     xml = re.sub(r'<texture type="skybox"[^>]*>(</texture>)?', "", xml)
-    if "<mesh " in xml:
-        pytest.skip("the world reads Safety-Gymnasium's mesh files (the Racecar), which only its venv has")
+    if "<mesh " in xml:  # the Racecar: its mesh files are in Safety-Gymnasium's venv only; this suite's inline copies
+        xml = _inline_meshes(xml)
     model = mujoco.MjModel.from_xml_string(xml)
     data = mujoco.MjData(model)
     goal = model.body("goal").id if "goal" in fixture["layout_names"] else None
@@ -192,10 +192,27 @@ def test_rollouts_equal_safety_gymnasiums_world_compiled_by_this_mujoco(path):
         np.testing.assert_allclose(env.data.sensordata, data.sensordata, rtol=0, atol=tolerance, err_msg=f"step {t}")
 
 
-AGREEMENT = {"Car": (1e-9, 100), "Ant": (1e-6, 40), "Doggo": (1e-6, 30)}
+def _inline_meshes(xml: str) -> str:
+    """The Racecar's world ``xml`` as Safety-Gymnasium has it on MuJoCo 2.3.3, for this MuJoCo: each ``<mesh name=...
+    file=...>`` replaced by the same-named inline mesh of this suite's racecar.xml (tests/test_navigation_robots.py
+    checks the compiled meshes equal), and body car_body given the <inertial> 2.3.3 computes from its mesh, as
+    racecar.xml writes it out (MuJoCo >= 3 computes that mesh's volume 38% larger; see racecar.xml)."""
+    robot = (ASSETS / "racecar.xml").read_text()
+    ours = {m[1]: m[0] for m in re.finditer(r'<mesh name="([^"]+)"[^>]*?/>', robot, re.S)}
+    xml, count = re.subn(r'<mesh name="([^"]+)" file="[^"]*"[^>]*?(/>|>\s*</mesh>)', lambda m: ours[m[1]], xml)
+    assert count == len(ours), f"{count} meshes in the world, {len(ours)} in racecar.xml"
+    inertial = re.search(r'<body name="car_body">.*?(<inertial[^>]*/>)', robot, re.S)[1]
+    xml, count = re.subn(r'<body name="car_body">', lambda m: m[0] + inertial, xml)
+    assert count == 1, "the world has no body car_body"
+    return xml
+
+
+AGREEMENT = {"Car": (1e-9, 100), "Racecar": (1e-9, 3), "Ant": (1e-6, 40), "Doggo": (1e-6, 30)}
 """(tolerance, steps) of the whole-rollout agreement with Safety-Gymnasium's world in this MuJoCo, measured over
 the fixtures' 100 steps: the Car stays within 1e-12; the legged robots' contacts amplify the rounding of the
-poses kept in the state instead of the model (1e-9 by about step 25, 1e-6 by 35-50; docs/navigation.md)."""
+poses kept in the state instead of the model (1e-9 by about step 25, 1e-6 by 35-50; docs/navigation.md); the
+Racecar agrees to 1e-10 until its right front wheel first touches its own front box (steps 3-4 on the 12
+fixtures), a contact MuJoCo's convex collision solves to a tolerance: the rollouts part by 1e-3 by steps 4-8."""
 
 
 # --- the env's contract -----------------------------------------------------------------------------------------
