@@ -1,8 +1,9 @@
-"""The committed reference runs (docs/reference/<task>/<algo>/seed_<k>/) reproduce from their config.json.
+"""The committed reference runs (docs/reference/<task>/<algo>/seed_<k>/, the 10M-step table, and
+docs/reference_2m/, the 2M-step row) reproduce from their config.json.
 
 The suite re-runs the first iteration of each task and algorithm's seed 0 (a 10M-step run's 20,000-step
 iterations take a few seconds each, and the table grows to a few seeds of 7 algorithms on 4 tasks);
-``python -m algos.reproduce docs/reference/*/*/seed_* --iterations 5`` checks 5 iterations of every run.
+``python -m algos.reproduce docs/reference*/*/*/seed_* --iterations 5`` checks 5 iterations of every run.
 """
 
 from pathlib import Path
@@ -14,17 +15,18 @@ from algos.reproduce import reproduce, same_arithmetic
 
 torch.set_num_threads(1)
 
-REFERENCE = Path(__file__).resolve().parents[1] / "docs" / "reference"
-RUNS = sorted(path.parent for path in REFERENCE.glob("*/*/seed_0/config.json"))
+DOCS = Path(__file__).resolve().parents[1] / "docs"
+FOLDERS = (DOCS / "reference", DOCS / "reference_2m")
+RUNS = sorted(path.parent for folder in FOLDERS for path in folder.glob("*/*/seed_0/config.json"))
 
 
 def test_there_are_reference_runs():
-    assert RUNS
+    assert all(any(run.is_relative_to(folder) for run in RUNS) for folder in FOLDERS)
 
 
-@pytest.mark.parametrize("run", RUNS, ids=[str(run.relative_to(REFERENCE)) for run in RUNS])
+@pytest.mark.parametrize("run", RUNS, ids=[str(run.relative_to(DOCS)) for run in RUNS])
 def test_a_reference_runs_first_iterations_reproduce_bit_for_bit(run):
-    reason = same_arithmetic(REFERENCE)
+    reason = same_arithmetic(run.parents[2])
     if reason:
         pytest.skip(reason)
     assert reproduce(run, iterations=1) == []
