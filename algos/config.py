@@ -94,33 +94,49 @@ class Preset:
     algos: tuple[str, ...]
     """The algorithms it is for (another one with this preset is a ConfigError)."""
     settings: dict[str, Any]
+    """What every run of it gets."""
     summary: str
     """One line for ``--help``: what it is and where it was measured."""
+    per_algo: dict[str, dict[str, Any]] = field(default_factory=dict)
+    """What only some algorithms' runs get besides (their own keys), by algorithm."""
 
 
 PRESETS: tuple[Preset, ...] = (
     Preset("crpo-projected", ("crpo",),
            {"rectification": "projected", "projection_band": 10.0, "critic_epochs": 10},
            "projected CRPO with its recommended band and critic fit (docs/crpo_projected.md, 'The critic fit')"),
+    Preset("sample-efficient", ("crpo", "pdo"), {"steps_per_iteration": 2048, "num_envs": 2},
+           "the velocity tasks in 2M steps (--iterations 977): 2,048-step iterations over 2 sub-envs, PDO's dual "
+           "step 0.005 (the same per env step as the defaults' 0.05 per 20,000), CRPO's eta 0; OmniSafe's best 10M "
+           "Hopper return on 2 of 3 seeds of PDO (docs/reference.md, 'In 2M steps')",
+           per_algo={"pdo": {"dual_lr": 0.005}, "crpo": {"eta": 0.0}}),
 )
 
 
-def preset_assignments(name: str, algos: Sequence[str]) -> list[str]:
-    """The ``--set`` strings of preset ``name`` for runs of ``algos``; ConfigError for an unknown name or algo."""
+def _assignment(key: str, value: Any) -> str:
+    return f"{key}={','.join(map(str, value)) if isinstance(value, tuple) else value}"
+
+
+def preset_assignments(name: str, algos: Sequence[str]) -> dict[str, list[str]]:
+    """Per algorithm of ``algos``, the ``--set`` strings preset ``name`` gives its runs; ConfigError for an
+    unknown name or an algorithm the preset is not for."""
     for preset in PRESETS:
         if preset.name == name:
             others = [a for a in algos if a not in preset.algos]
             if others:
                 raise ConfigError(f"--preset {name} is for {', '.join(preset.algos)}, not {', '.join(others)}")
-            return [f"{k}={','.join(map(str, v)) if isinstance(v, tuple) else v}" for k, v in preset.settings.items()]
+            return {algo: [_assignment(k, v) for k, v in {**preset.settings, **preset.per_algo.get(algo, {})}.items()]
+                    for algo in algos}
     raise ConfigError(f"unknown --preset {name!r}{_suggestion(name, [p.name for p in PRESETS])}; "
                       f"expected one of {', '.join(p.name for p in PRESETS)}")
 
 
 def presets_help() -> str:
     """The presets for ``--help``: one line each."""
-    return "\n".join(f"  {p.name} (--algo {', '.join(p.algos)}): "
-                     + ", ".join(f"{k}={v}" for k, v in p.settings.items()) + f"; {p.summary}" for p in PRESETS)
+    def listed(p: Preset) -> str:
+        own = "".join(f"; {algo}: " + ", ".join(f"{k}={v}" for k, v in extra.items()) for algo, extra in p.per_algo.items())
+        return ", ".join(f"{k}={v}" for k, v in p.settings.items()) + own
+    return "\n".join(f"  {p.name} (--algo {', '.join(p.algos)}): {listed(p)}; {p.summary}" for p in PRESETS)
 
 
 def _navigation_ids() -> tuple[str, ...]:

@@ -227,6 +227,18 @@ def test_claims_on_synthetic_runs_match_hand_computed_numbers(tmp_path):
     assert "range of means 75.0 = 30.0 x the seed std 2.5 -> holds" in text
 
 
+def test_a_presets_settings_go_to_their_algorithms_runs_and_set_and_sweeps_come_after(tmp_path):
+    from safe_suite.bench import runner
+    from safe_suite.bench.runner import Sweep
+
+    preset = {"crpo": ["num_envs=2", "eta=0.0"], "pdo": ["num_envs=2", "dual_lr=0.005"]}
+    runs = runner.plan_bench(tmp_path, ["SafeHopperVelocity-v0"], ["crpo", "pdo"], seeds=1, iterations=1,
+                             overrides=["num_envs=4"], sweeps=[Sweep.parse("max_kl=0.02")], algo_overrides=preset)
+    by_algo = {run.config.algo: run.config for run in runs}
+    assert (by_algo["crpo"].eta, by_algo["crpo"].num_envs, by_algo["crpo"].max_kl) == (0.0, 4, 0.02)
+    assert (by_algo["pdo"].dual_lr, by_algo["pdo"].eta, by_algo["pdo"].num_envs) == (0.005, 2.0, 4)
+
+
 def test_a_killed_local_worker_fails_only_its_run_and_a_fresh_worker_takes_the_rest(tmp_path):
     import multiprocessing
     import os

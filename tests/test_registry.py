@@ -177,12 +177,25 @@ def test_train_help_documents_every_key_under_its_algorithms_heading():
 
 def test_the_crpo_projected_preset_gives_the_recommended_settings():
     config = apply_overrides(config_for_task("SafeCartPole-v0", algo="crpo"),
-                             config_module.preset_assignments("crpo-projected", ["crpo"]))
+                             config_module.preset_assignments("crpo-projected", ["crpo"])["crpo"])
     assert (config.rectification, config.projection_band, config.critic_epochs) == ("projected", 10.0, 10)
     with pytest.raises(ConfigError, match="is for crpo, not pdo"):
         config_module.preset_assignments("crpo-projected", ["crpo", "pdo"])
     with pytest.raises(ConfigError, match="did you mean 'crpo-projected'"):
         config_module.preset_assignments("crpo-projectd", ["crpo"])
+
+
+def test_the_sample_efficient_preset_gives_each_algorithm_only_its_own_keys():
+    """The 2M row's settings, and the config of docs/reference_2m's runs: PDO gets no eta, CRPO no dual step."""
+    settings = config_module.preset_assignments("sample-efficient", ["crpo", "pdo"])
+    assert settings == {"crpo": ["steps_per_iteration=2048", "num_envs=2", "eta=0.0"],
+                        "pdo": ["steps_per_iteration=2048", "num_envs=2", "dual_lr=0.005"]}
+    pdo = apply_overrides(config_for_task("SafeHopperVelocity-v0", algo="pdo"), settings["pdo"])
+    assert (pdo.steps_per_iteration, pdo.num_envs, pdo.dual_lr, pdo.eta) == (2048, 2, 0.005, 2.0)
+    crpo = apply_overrides(config_for_task("SafeHopperVelocity-v0", algo="crpo"), settings["crpo"])
+    assert (crpo.eta, crpo.dual_lr) == (0.0, config_for_task("SafeHopperVelocity-v0", algo="crpo").dual_lr)
+    with pytest.raises(ConfigError, match="is for crpo, pdo, not cpo"):
+        config_module.preset_assignments("sample-efficient", ["pdo", "cpo"])
 
 
 def test_zero_iterations_is_refused():

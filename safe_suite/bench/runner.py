@@ -25,7 +25,7 @@ import traceback
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterable, Optional, Protocol, Sequence
+from typing import Any, Callable, Iterable, Mapping, Optional, Protocol, Sequence
 
 from algos.config import ConfigError, TrainConfig, apply_overrides, config_for_task
 from algos.run_folder import CONFIG, ERROR, RunFolder, config_differences, count_metrics_rows, inspect_run, read_config
@@ -92,11 +92,13 @@ def plan_bench(
     iterations: int,
     overrides: Sequence[str] = (),
     sweeps: Sequence[Sweep] = (),
+    algo_overrides: Optional[Mapping[str, Sequence[str]]] = None,
 ) -> list[RunSpec]:
     """Every run of the bench, its config validated (ConfigError names the bad setting).
 
-    Seeds are 0 .. seeds-1. Sweeps cross with each other and with ``algos``; ``overrides``
-    (``--set``) apply to every run, before the swept value.
+    Seeds are 0 .. seeds-1. Sweeps cross with each other and with ``algos``; ``algo_overrides`` (a
+    ``--preset``'s settings, by algorithm) apply first, then ``overrides`` (``--set``) to every run,
+    then the swept value.
     """
     if seeds < 1:
         raise ConfigError(f"--seeds must be a positive integer, got {seeds}")
@@ -114,7 +116,8 @@ def plan_bench(
         variant = variant_name(algo, point)
         for seed in range(seeds):
             base = config_for_task(env_id, algo=algo, seed=seed, iterations=iterations)
-            config = apply_overrides(base, [*overrides, *(f"{k}={v}" for k, v in point)])
+            config = apply_overrides(base, [*(algo_overrides or {}).get(algo, ()), *overrides,
+                                            *(f"{k}={v}" for k, v in point)])
             config = apply_overrides(config, [f"algo={algo}", f"env_id={env_id}", f"seed={seed}"])
             config.validate()
             runs.append(RunSpec(env_id, variant, seed, config, out_dir / env_id / variant / f"seed_{seed}"))

@@ -89,8 +89,8 @@ def run(args: argparse.Namespace) -> int:
         for env_id in envs:
             _check_env(env_id)
         sweeps = [Sweep.parse(text) for text in args.sweeps]
-        overrides = (preset_assignments(args.preset, algos) if getattr(args, "preset", None) else []) + args.overrides
-        runs = plan_bench(out, envs, algos, args.seeds, args.iterations, overrides, sweeps)
+        preset = preset_assignments(args.preset, algos) if getattr(args, "preset", None) else {}
+        runs = plan_bench(out, envs, algos, args.seeds, args.iterations, args.overrides, sweeps, preset)
         if out.exists() and not out.is_dir():
             raise ConfigError(f"--out {out} is an existing file; expected a folder")
         out.mkdir(parents=True, exist_ok=True)

@@ -74,7 +74,7 @@ def build_train_config(args: argparse.Namespace) -> TrainConfig:
     """The run config from parsed arguments; raises ConfigError for a bad value."""
     config = config_for_task(args.env, algo=args.algo, seed=args.seed, iterations=args.iterations)
     if getattr(args, "preset", None):
-        config = apply_overrides(config, preset_assignments(args.preset, [args.algo]))
+        config = apply_overrides(config, preset_assignments(args.preset, [args.algo])[args.algo])
     config = apply_overrides(config, args.settings)
     if args.steps_per_iteration is not None:
         config = apply_overrides(config, [f"steps_per_iteration={args.steps_per_iteration}"])
