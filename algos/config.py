@@ -108,7 +108,8 @@ PRESETS: tuple[Preset, ...] = (
     Preset("sample-efficient", ("crpo", "pdo"), {"steps_per_iteration": 2048, "num_envs": 2},
            "the velocity tasks in 2M steps (--iterations 977): 2,048-step iterations over 2 sub-envs, PDO's dual "
            "step 0.005 (the same per env step as the defaults' 0.05 per 20,000), CRPO's eta 0; OmniSafe's best 10M "
-           "Hopper return on 2 of 3 seeds of PDO (docs/reference.md, 'In 2M steps')",
+           "Hopper return on 2 of 3 seeds each of PDO and CRPO, PDO on HalfCheetah within 12 of its own 10M return "
+           "(docs/reference.md, 'In 2M steps')",
            per_algo={"pdo": {"dual_lr": 0.005}, "crpo": {"eta": 0.0}}),
 )
 
