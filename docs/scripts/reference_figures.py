@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import json
 import sys
 from pathlib import Path
 
@@ -74,7 +75,8 @@ def figure(task: Path, marks: dict[tuple[str, str], tuple[float, float]], window
             mean, std = curves.mean(axis=0), curves.std(axis=0)
             ax.plot(steps, mean, color=colour, label=f"{algo} ({len(seeds)} seed{'s' * (len(seeds) > 1)})")
             ax.fill_between(steps, mean - std, mean + std, color=colour, alpha=0.2, linewidth=0)
-        base = algo.split("-gamma")[0].split("-eta")[0]
+        # a variant's algorithm from its config.json (pdo-dual_optimizer=adam is OmniSafe's TRPOLag, kept whole)
+        base = algo if algo in OMNISAFE else json.loads(next((task / algo).glob("seed_*/config.json")).read_text())["algo"]
         # CRPO and PDO have no OmniSafe row: their mark is its best constrained one (the CRPO target)
         mark = marks.get((task.name, BEST if base in ("crpo", "pdo") else OMNISAFE.get(base, "")))
         if mark is not None:  # OmniSafe's published value at 1e7 steps, in the algorithm's colour (its best: black)
