@@ -1,4 +1,4 @@
-"""The layout draw read from blocks of doubles (``safe_suite/envs/navigation/layout.py``) against the scalar draw
+"""The compiled layout draw on blocks of doubles (``safe_suite/envs/navigation/layout.py``) against the scalar draw
 it replaced, kept here as :class:`ScalarLayoutGenerator`: one ``uniform`` call per coordinate of every try, as
 Safety-Gymnasium 1.0.0 makes them (``tests/test_navigation.py`` checks that one against Safety-Gymnasium's own
 layouts).
@@ -24,6 +24,7 @@ from typing import Optional, Sequence
 import numpy as np
 import pytest
 
+from safe_suite.envs.navigation import kernels, layout
 from safe_suite.envs.navigation.env import ROBOTS
 from safe_suite.envs.navigation.layout import (
     LayoutGenerator,
@@ -31,6 +32,7 @@ from safe_suite.envs.navigation.layout import (
     ResamplingError,
     _Doubles,
     placements_of,
+    raw_state_copies,
     uniform_is_mul_add,
 )
 from safe_suite.envs.navigation.levels import LEVELS, TASKS, task_level
@@ -292,23 +294,26 @@ def test_a_pickled_generator_draws_on_alike():
         assert [_outcome(other.build_layout), _layout(other.layout), _state(other.random)] == expected
 
 
-def test_the_stream_draws_only_what_is_used_until_it_reads_ahead():
-    """``_Doubles``: drawn within what is sure to be used, nothing to undo (the state is never saved); read
-    ahead, the generator is set back and advanced by exactly the doubles used."""
-    random = np.random.RandomState(5)
-    stream = _Doubles(random)
-    buffer, k = stream.refill(0, 2, 6)
-    assert len(buffer) == 6 and stream.saved is None
-    stream.close(6)
-    assert _state(random) == _state(_advanced(5, 6))
-    random = np.random.RandomState(5)
-    stream = _Doubles(random)
-    buffer, k = stream.refill(0, 2, 4)
-    buffer, k = stream.refill(4, 300, 2)  # beyond what is sure: read ahead
-    assert stream.saved is not None and stream.saved[0] == 4 and len(buffer) - k >= 300
-    np.testing.assert_array_equal(buffer[k:k + 300], _advanced(5, 4).random_sample(300))
-    stream.close(stream.base + k + 123)
-    assert _state(random) == _state(_advanced(5, 4 + 123))
+@pytest.mark.parametrize("raw", [True, False])
+def test_the_stream_leaves_the_generator_past_the_doubles_used(raw, monkeypatch):
+    """``_Doubles``: blocks of doubles as the scalar draws give them (growing from FIRST_BLOCK), and closed at any
+    point within the block in use, the generator exactly that many doubles past its start: by copying the state's
+    bytes (this numpy supports it) and by ``set_state`` (the fallback)."""
+    assert raw_state_copies()
+    for used_in_last in (0, 1, 2, 77, layout.FIRST_BLOCK * 2 - 1):
+        random = np.random.RandomState(5)
+        stream = _Doubles(random)
+        if not raw:
+            stream.address = None
+        first = stream.next_block().copy()
+        second = stream.next_block().copy()
+        assert len(first) == layout.FIRST_BLOCK and len(second) == 2 * layout.FIRST_BLOCK
+        expected = _advanced(5, 0).random_sample(3 * layout.FIRST_BLOCK)
+        np.testing.assert_array_equal(np.concatenate((first, second)), expected)
+        stream.close(stream.base + used_in_last)
+        assert _state(random) == _state(_advanced(5, layout.FIRST_BLOCK + used_in_last))
+    with pytest.raises(AssertionError, match="not within the block in use"):
+        stream.close(1)
 
 
 def _advanced(seed: int, doubles: int) -> np.random.RandomState:
@@ -318,18 +323,34 @@ def _advanced(seed: int, doubles: int) -> np.random.RandomState:
     return random
 
 
-def test_the_one_by_one_test_is_the_array_test():
-    """Python floats and numpy arrays give the same ``low + range * d`` and the same ``sqrt(dx*dx + dy*dy) < r``
-    (``np.square`` is a product): on a million random pairs, the same bits and the same decisions."""
+def test_the_compiled_try_is_the_python_try():
+    """The kernel's ``low + range * d`` and ``sqrt(dx*dx + dy*dy) < r`` are Python's (no fused multiply-add, no
+    reordering): one placement tried against a placed point on random doubles stops at the first try that
+    Python's loop over the same doubles stops at, with the same coordinates."""
     rng = np.random.RandomState(0)
-    d = rng.random_sample((4, 250_000))
-    low, span = -1.62, 3.24
-    x = low + span * d[0]
-    qx = low + span * d[1]
-    dx, dy = x - qx, (low + span * d[2]) - (low + span * d[3])
-    gap = np.sqrt(np.square(dx) + np.square(dy))
-    picks = rng.randint(0, d.shape[1], 2000)
-    assert [low + span * v for v in d[0, picks].tolist()] == x[picks].tolist()
-    assert [sqrt(a * a + b * b) for a, b in zip(dx[picks].tolist(), dy[picks].tolist())] == gap[picks].tolist()
-    r = 0.8
-    assert [sqrt(a * a + b * b) < r for a, b in zip(dx[picks].tolist(), dy[picks].tolist())] == (gap[picks] < r).tolist()
+    boxes = np.array([[-1.62, 3.24, -1.62, 3.24]] * 2)
+    placed = np.empty((2, 2))
+    outcomes = set()
+    for trial in range(40):
+        doubles = rng.random_sample(400)
+        r = 0.4 + 0.05 * trial
+        reach = np.array([[0.0, 0.0], [r, 0.0]])
+        progress = np.zeros(4, dtype=np.int64)
+        status = kernels.sample_layout(doubles, progress, boxes, reach, placed, 199, 1)
+        xs = [-1.62 + 3.24 * d for d in doubles.tolist()]
+        first = (xs[0], xs[1])
+        expected = None
+        for u in range(1, 200):
+            x, y = xs[2 * u], xs[2 * u + 1]
+            if not sqrt((x - first[0]) * (x - first[0]) + (y - first[1]) * (y - first[1])) < r:
+                expected = (u, x, y)
+                break
+        if expected is None:
+            assert status == kernels.FAILED
+            outcomes.add(status)
+            continue
+        assert status == kernels.DONE
+        assert int(progress[0]) == 2 * expected[0] + 2
+        assert placed.tolist() == [list(first), [expected[1], expected[2]]]
+        outcomes.add(status)
+    assert outcomes == {kernels.DONE, kernels.FAILED}
