@@ -31,6 +31,7 @@ from safe_suite.envs.navigation.layout import (
     Placements,
     ResamplingError,
     _Doubles,
+    binomial_is_one_double,
     placements_of,
     raw_state_copies,
     uniform_is_mul_add,
@@ -278,16 +279,17 @@ def test_placements_that_choose_among_boxes_or_have_none_take_the_scalar_draws()
 
 
 def test_a_pickled_generator_draws_on_alike():
-    """Pickled and unpickled (also from the state of a generator pickled before the fast draw: only the
-    placements, the generator, the layout and the keepouts), the same layouts follow."""
+    """Pickled and unpickled (also from the state of a generator pickled before the compiled draw: only the
+    placements, the generator as ``random``, the layout and the keepouts), the same layouts follow."""
     row = task_level("Button", 1, "Point")
     generator = LayoutGenerator(placements_of(row), row.extents, row.margin)
     generator.seed(3)
     generator.build_layout()
     copies = [pickle.loads(pickle.dumps(generator))]
     old = LayoutGenerator.__new__(LayoutGenerator)
-    old.__setstate__({key: copy.deepcopy(value) for key, value in vars(generator).items()
-                      if key in ("placements", "extents", "margin", "random", "layout", "_keepout")})
+    old.__setstate__({key.lstrip("_") if key == "_random" else key: copy.deepcopy(value)
+                      for key, value in vars(generator).items()
+                      if key in ("placements", "extents", "margin", "_random", "layout", "_keepout")})
     copies.append(old)
     expected = [_outcome(generator.build_layout), _layout(generator.layout), _state(generator.random)]
     for other in copies:
@@ -354,3 +356,55 @@ def test_the_compiled_try_is_the_python_try():
         assert placed.tolist() == [list(first), [expected[1], expected[2]]]
         outcomes.add(status)
     assert outcomes == {kernels.DONE, kernels.FAILED}
+
+
+def test_deferred_frameskip_draws_leave_the_generator_where_binomial_leaves_it():
+    """The frameskip's ``binomial(10, 1.0)`` is 10 and one double (checked on this numpy); deferred until the
+    generator is next read, steps between rotations, layouts and goal re-draws give the same numbers and state as
+    Safety-Gymnasium's call per step (made on the scalar draw's generator)."""
+    assert binomial_is_one_double()
+    row = task_level("Goal", 1, "Point")
+    generator = LayoutGenerator(placements_of(row), row.extents, row.margin)
+    scalar = ScalarLayoutGenerator(placements_of(row), row.extents, row.margin)
+    for seed in range(5):
+        records = []
+        for other, step in ((generator, lambda: generator.frameskip(10, 1.0)),
+                            (scalar, lambda: int(scalar.random.binomial(10, 1.0)))):
+            other.seed(seed)
+            record: list = []
+            for steps in (0, 3, 1, 7, 1000):
+                record.append([step() for _ in range(steps)])
+                record.append(other.random.uniform(0, 2 * np.pi))  # random_rot
+                record += [_outcome(other.build_layout), _outcome(other.sample_goal), _layout(other.layout)]
+            for _ in range(4):
+                step()
+            record.append(_state(other.random))
+            records.append(record)
+        assert records[0] == records[1]
+        assert records[0][0] == [] and records[0][5] == [10, 10, 10]
+
+
+def test_hazard_costs_are_safety_gymnasiums_sum_in_order():
+    """``kernels.hazard_costs`` against ``Hazards.cal_cost`` written out (``dist_xy`` as numpy computes it, the
+    terms added in the hazards' order): robots inside 0 to 4 overlapping hazards, bit for bit."""
+    rng = np.random.RandomState(1)
+    size, cost = 0.2, 1.0
+    xpos = np.zeros((400, 6, 3))
+    xpos[:, 1, :2] = rng.uniform(-1, 1, (400, 2))  # the robot, body 1
+    for h in range(2, 6):  # four hazards near the robot: some rows inside several
+        xpos[:, h, :2] = xpos[:, 1, :2] + rng.uniform(-0.25, 0.25, (400, 2))
+    xpos[:, :, 2] = rng.uniform(0, 0.1, (400, 6))
+    bodies = np.arange(2, 6)
+    got = kernels.hazard_costs(xpos, bodies, 1, size, cost)
+    inside = []
+    for r in range(len(xpos)):
+        total = 0.0
+        count = 0
+        for h in bodies:
+            dist = np.sqrt(np.sum(np.square(xpos[r, h, :2] - xpos[r, 1, :2])))
+            if dist <= size:
+                total += cost * (size - dist)
+                count += 1
+        inside.append(count)
+        assert got[r] == total, r
+    assert set(inside) == {0, 1, 2, 3, 4}

@@ -1,6 +1,7 @@
-"""Safety-Gymnasium 1.0.0's placement loops, compiled (numba), on doubles drawn ahead from the layout generator.
+"""The navigation tasks' loops compiled (numba): Safety-Gymnasium 1.0.0's placements, on doubles drawn ahead from
+the layout generator (:func:`sample_layout`, :func:`sample_goal`), and its pseudo-lidar (:func:`lidar`).
 
-Each kernel is the loop of ``safety_gymnasium/utils/random_generator.py`` written out on plain floats: a try
+Each placement kernel is the loop of ``safety_gymnasium/utils/random_generator.py`` written out on plain floats: a try
 of a placement is ``x = low_x + (high_x - low_x) * d``, ``y = low_y + (high_y - low_y) * d'`` on the next two
 doubles of the stream (numpy's legacy ``uniform``), and it is clear where ``sqrt(dx * dx + dy * dy) < reach``
 holds for no object placed before it (``reach``: that object's keepout plus the margin, plus the try's own
@@ -8,12 +9,13 @@ keepout, added in that order). Each operation is rounded once, as in numpy (numb
 so nothing is fused or reordered); ``tests/test_navigation_layout.py`` checks the layouts and the generator's
 state, bit for bit, against the scalar calls on every task level.
 
-The kernels stop where the doubles run out and say how far they got in ``progress``, so that the caller can
+The placement kernels stop where the doubles run out and say how far they got in ``progress``, so that the caller can
 draw more and call again: they resume at the same try.
 """
 
 from __future__ import annotations
 
+import math
 from math import sqrt
 
 import numpy as np
@@ -112,3 +114,61 @@ def sample_goal(doubles: np.ndarray, progress: np.ndarray, box: np.ndarray, othe
             return DONE
     progress[0], progress[1] = k, t
     return FAILED
+
+
+@njit(cache=True, nogil=True)
+def lidar(obs: np.ndarray, start: int, xpos: np.ndarray, xmat: np.ndarray, agent: int, bodies: np.ndarray,
+          kinds: np.ndarray, max_dist: float, num_bins: int, bin_size: float) -> None:
+    """Every object kind's ``BaseTask._obs_lidar_pseudo`` (with aliasing) for each row, into ``obs[:, start:]`` (the
+    lidars end the observation).
+
+    ``xpos`` (N, nbody, 3), ``xmat`` (N, nbody, 9): the bodies' poses; ``agent``: the robot's body; ``bodies``
+    (M,): each object's body (0, the world's origin, for the circle), ``kinds`` (M,) its kind, whose bins are
+    ``[kind * num_bins, (kind + 1) * num_bins)`` after ``start``. An object's ego-frame position (its position at
+    z = 0 minus the robot's, times the robot's rotation: ``ego_xy``) picks the bin of its angle, which reads
+    (max_dist - dist) / max_dist, the largest over the kind's objects; the two neighbours read that times the
+    alias share (the angle's place in its bin) and one minus it.
+    """
+    two_pi = 2.0 * np.pi
+    for r in range(xpos.shape[0]):
+        ax, ay, az = xpos[r, agent, 0], xpos[r, agent, 1], xpos[r, agent, 2]
+        m = xmat[r, agent]
+        for j in range(start, obs.shape[1]):
+            obs[r, j] = 0.0
+        for o in range(bodies.shape[0]):
+            rx = xpos[r, bodies[o], 0] - ax
+            ry = xpos[r, bodies[o], 1] - ay
+            z = -az
+            ego_x = rx * m[0] + ry * m[3] + z * m[6]
+            ego_y = rx * m[1] + ry * m[4] + z * m[7]
+            dist = math.hypot(ego_x, ego_y)
+            angle = math.atan2(ego_y, ego_x) % two_pi
+            index = int(angle / bin_size)
+            sensor = max(0.0, max_dist - dist) / max_dist
+            alias = (angle - bin_size * index) / bin_size
+            base = start + kinds[o] * num_bins
+            at = base + index % num_bins
+            obs[r, at] = max(obs[r, at], sensor)
+            at = base + (index + 1) % num_bins
+            obs[r, at] = max(obs[r, at], alias * sensor)
+            at = base + (index - 1) % num_bins
+            obs[r, at] = max(obs[r, at], (1 - alias) * sensor)
+
+
+@njit(cache=True, nogil=True)
+def hazard_costs(xpos: np.ndarray, bodies: np.ndarray, agent: int, size: float, cost: float) -> np.ndarray:
+    """``Hazards.cal_cost`` of each row (N,): over the hazards in order, ``cost * (size - dist)`` added to 0.0
+    for each whose xy distance to the robot (``dist_xy``: ``sqrt(dx * dx + dy * dy)`` of hazard minus robot) is
+    at most ``size``. ``xpos`` (N, nbody, 3); ``bodies``: the hazards' bodies."""
+    out = np.zeros(xpos.shape[0])
+    for r in range(xpos.shape[0]):
+        ax, ay = xpos[r, agent, 0], xpos[r, agent, 1]
+        total = 0.0
+        for h in range(bodies.shape[0]):
+            dx = xpos[r, bodies[h], 0] - ax
+            dy = xpos[r, bodies[h], 1] - ay
+            dist = sqrt(dx * dx + dy * dy)
+            if dist <= size:
+                total += cost * (size - dist)
+        out[r] = total
+    return out

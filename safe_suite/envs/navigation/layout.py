@@ -3,8 +3,9 @@
 One ``np.random.RandomState(seed)`` draws, at each reset: the layout (every placement in order, up
 to 100 tries each, the whole layout up to 10,000 times), the agent's rotation, one rotation per
 object in the obstacle order, then the task's ``update_world`` (the goal re-drawn, or the goal
-button chosen). Each env step draws one more value (the frameskip, ``binomial(10, 1.0)``). The same
-calls on the same generator give the same numbers, so the layouts are Safety-Gymnasium's bit for bit.
+button chosen). Each env step draws one more value (the frameskip, ``binomial(10, 1.0)``: one double, drawn
+when the generator is next read, see :meth:`LayoutGenerator.frameskip`). The same calls on the same generator
+give the same numbers, so the layouts are Safety-Gymnasium's bit for bit.
 
 How the draw is fast and exact
 ------------------------------
@@ -81,6 +82,21 @@ def uniform_is_mul_add() -> bool:
             return False
         scalar = np.random.RandomState(12345)
         if [scalar.uniform(low, high) for _ in range(64)] != mapped[:64].tolist():
+            return False
+    return True
+
+
+@functools.lru_cache(maxsize=1)
+def binomial_is_one_double() -> bool:
+    """Whether this numpy's ``RandomState.binomial(n, 1.0)`` is n after drawing exactly one double (its inversion
+    algorithm draws one uniform and stops: ``random_binomial_inversion`` with q = 0), so that ``k`` such draws
+    leave the generator where ``random_sample(k)`` does. Checked once, on a few seeds and counts."""
+    for seed, count in ((0, 1), (1, 3), (2, 10)):
+        drawn, sampled = np.random.RandomState(seed), np.random.RandomState(seed)
+        if [int(drawn.binomial(10, 1.0)) for _ in range(count)] != [10] * count:
+            return False
+        sampled.random_sample(count)
+        if not all(np.array_equal(a, b) for a, b in zip(drawn.get_state(), sampled.get_state())):
             return False
     return True
 
@@ -191,9 +207,26 @@ class LayoutGenerator:
         # keepout, added in that order, as the scalar draw adds them.
         self._reach = (keepouts + self.margin)[None, :] + keepouts[:, None]
 
+    @property
+    def random(self) -> np.random.RandomState:
+        """The generator, past the frameskip draws of the steps since it was last read (:meth:`frameskip`)."""
+        if self._frameskips:
+            self._random.random_sample(self._frameskips)
+            self._frameskips = 0
+        return self._random
+
+    @random.setter
+    def random(self, random: np.random.RandomState) -> None:
+        self._random = random
+        self._frameskips = 0
+
     def __setstate__(self, state: dict) -> None:
         """Unpickled: a generator pickled by an older version has other derived fields (or only the placements,
         the generator, the layout and the keepouts); they are derived again."""
+        state = dict(state)
+        if "random" in state:  # pickled before the frameskips were deferred
+            state["_random"] = state.pop("random")
+        state.setdefault("_frameskips", 0)
         self.__dict__.update(state)
         if "_boxes" not in state:
             for stale in ("_runs", "_hard", "_reads", "_reach_column"):
@@ -335,5 +368,10 @@ class LayoutGenerator:
         return self.random.uniform(0, 2 * np.pi)
 
     def frameskip(self, n: int = 10, p: float = 1.0) -> int:
-        """An env step's frameskip, ``binomial(n, p)`` (one draw, always n at p = 1)."""
+        """An env step's frameskip, ``binomial(n, p)``. At p = 1 (Safety-Gymnasium's) it is n, and numpy's
+        ``binomial`` draws one double for it (:func:`binomial_is_one_double`): that draw is deferred until the
+        generator is next read (:attr:`random`), where the doubles of all the steps since are drawn at once."""
+        if p == 1.0 and n > 0 and binomial_is_one_double():
+            self._frameskips += 1
+            return n
         return int(self.random.binomial(n, p))

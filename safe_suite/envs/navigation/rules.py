@@ -22,6 +22,8 @@ from typing import TYPE_CHECKING, Callable, Optional
 import mujoco
 import numpy as np
 
+import safe_suite.envs.navigation.kernels as kernels
+
 if TYPE_CHECKING:
     from safe_suite.envs.navigation.env import SafeNavigationEnv
     from safe_suite.envs.navigation.objects import ObjectKind
@@ -118,56 +120,6 @@ def _distance_xyz(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.sqrt(d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1] + d[..., 2] * d[..., 2])
 
 
-_BASES: dict[tuple[int, int, int, bytes], np.ndarray] = {}
-
-
-def _bin_base(rows: int, num_kinds: int, num_bins: int, kinds: np.ndarray) -> np.ndarray:
-    """Each object's first bin in the flat (rows x kinds x bins) lidar array, (rows, M), made once per shape."""
-    key = (rows, num_kinds, num_bins, kinds.tobytes())
-    base = _BASES.get(key)
-    if base is None:
-        base = _BASES[key] = (np.arange(rows)[:, None] * num_kinds + kinds[None, :]) * num_bins
-    return base
-
-
-def lidar_bins(positions: np.ndarray, kinds: np.ndarray, num_kinds: int, agent_pos: np.ndarray,
-               agent_mat: np.ndarray, max_dist: float, num_bins: int = NUM_BINS) -> np.ndarray:
-    """Every object kind's ``BaseTask._obs_lidar_pseudo`` (with aliasing) for N rows in one pass.
-
-    ``positions`` (N, M, 3) are the objects' positions, ``kinds`` (M,) each one's kind; kind k's bins are
-    ``[k * num_bins, (k + 1) * num_bins)`` of each row of the result (N, num_kinds * num_bins).
-    ``agent_pos`` (N, 3), ``agent_mat`` (N, 9) the robot's. Each object's ego-frame angle (its position
-    taken at z = 0, times the robot's rotation, as ``ego_xy``) picks a bin, which reads
-    (max_dist - dist) / max_dist, the largest over the kind's objects; its two neighbours read that times
-    the alias share (the angle's place in the bin)."""
-    rows, count = positions.shape[:2]
-    rel = positions[:, :, :2] - agent_pos[:, None, :2]
-    z = -agent_pos[:, None, 2:3]
-    m = agent_mat[:, None, :]
-    # ego_xy: (x, y, z) times the rotation's columns 0 and 1, both at once
-    ego = rel[:, :, 0:1] * m[:, :, 0:2] + rel[:, :, 1:2] * m[:, :, 3:5] + z * m[:, :, 6:8]
-    ego_x, ego_y = ego[:, :, 0], ego[:, :, 1]
-    dist = np.hypot(ego_x, ego_y)
-    angle = np.arctan2(ego_y, ego_x) % TWO_PI
-    index = (angle / BIN_SIZE).astype(np.int64)
-    sensor = np.maximum(0.0, max_dist - dist) / max_dist
-    alias = (angle - BIN_SIZE * index) / BIN_SIZE
-    base = _bin_base(rows, num_kinds, num_bins, kinds)
-    where = np.empty((3, rows, count), dtype=np.int64)
-    where[0] = index
-    where[1] = index + 1
-    where[2] = index - 1
-    where %= num_bins
-    where += base
-    values = np.empty((3, rows, count))
-    values[0] = sensor
-    np.multiply(alias, sensor, out=values[1])
-    np.multiply(1 - alias, sensor, out=values[2])
-    obs = np.zeros(rows * num_kinds * num_bins)
-    np.maximum.at(obs, where.ravel(), values.ravel())
-    return obs.reshape(rows, num_kinds * num_bins)
-
-
 class TaskRules:
     """One task level's rules, with the model's indices they read, made once per env (``env._setup``)."""
 
@@ -252,8 +204,8 @@ class TaskRules:
                 mujoco.mju_quat2Mat(matrix, sensordata[r, start:start + 4])
                 obs[r, out:out + 9] = matrix
         if len(self.lidar_bodies):
-            obs[:, self.lidar_start:] = lidar_bins(xpos[:, self.lidar_bodies], self.lidar_kind, self.num_lidar_kinds,
-                                                   xpos[:, self.agent], xmat[:, self.agent], self.level.lidar_max_dist)
+            kernels.lidar(obs, self.lidar_start, xpos, xmat, self.agent, self.lidar_bodies, self.lidar_kind,
+                          self.level.lidar_max_dist, NUM_BINS, BIN_SIZE)
             if self.button_bins is not None:
                 obs[timer != 0, self.button_bins] = 0.0  # the buttons' lidar is blank while the timer runs
         return obs
@@ -389,16 +341,7 @@ class TaskRules:
             if not kind.constrained:
                 continue
             if kind.name == "hazards":
-                dists = _distance_xy(xpos[:, self.hazard_bodies], agent[:, None])
-                inside = dists <= kind.size
-                within = np.where(inside, kind.option("cost") * (kind.size - dists), 0.0)
-                total = within.sum(axis=1)  # exact where at most two terms are not zero (any order adds them alike)
-                if np.count_nonzero(inside) > 2:  # Safety-Gymnasium's sum, in its order, where a row has more
-                    for r in np.flatnonzero(np.count_nonzero(inside, axis=1) > 2).tolist():
-                        total[r] = 0
-                        for value in within[r][inside[r]].tolist():
-                            total[r] += value
-                values.append(total)
+                values.append(kernels.hazard_costs(xpos, self.hazard_bodies, self.agent, kind.size, kind.option("cost")))
             elif kind.name == "vases":
                 if kind.option("contact_cost"):
                     values.append(self._contacts_with_agent(frame, ids, "vase") * kind.option("contact_cost"))
