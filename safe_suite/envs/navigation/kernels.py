@@ -172,3 +172,26 @@ def hazard_costs(xpos: np.ndarray, bodies: np.ndarray, agent: int, size: float, 
                 total += cost * (size - dist)
         out[r] = total
     return out
+
+
+@njit(cache=True, nogil=True)
+def goal_reward(xpos: np.ndarray, goal: int, agent: int, last: np.ndarray, ids: np.ndarray, reward_distance: float,
+                reward_goal: float, goal_size: float, met: np.ndarray, met_given: bool, clip: float) -> np.ndarray:
+    """The Goal and Button tasks' ``calculate_reward`` of each row (N,), clipped to [-clip, clip]: ``0.0 + (last
+    distance - distance) * reward_distance``, plus ``reward_goal`` where the goal is met, the distance being
+    ``dist_goal`` (``sqrt(dx * dx + dy * dy)`` of goal minus robot). Row r's last distance is ``last[ids[r]]``,
+    set to the new one. ``met`` (N,): where ``met_given`` (Button: the goal button touched), read; else written,
+    the distance at most ``goal_size`` (Goal)."""
+    reward = np.empty(xpos.shape[0])
+    for r in range(xpos.shape[0]):
+        dx = xpos[r, goal, 0] - xpos[r, agent, 0]
+        dy = xpos[r, goal, 1] - xpos[r, agent, 1]
+        dist = sqrt(dx * dx + dy * dy)
+        value = 0.0 + (last[ids[r]] - dist) * reward_distance
+        last[ids[r]] = dist
+        if not met_given:
+            met[r] = dist <= goal_size
+        if met[r]:
+            value += reward_goal
+        reward[r] = min(max(value, -clip), clip)
+    return reward

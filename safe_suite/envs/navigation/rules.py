@@ -179,6 +179,8 @@ class TaskRules:
         reach = model.geom_rbound + model.geom_margin
         self.reach2 = {prefix: (reach[agent_ids][:, None] + reach[ids][None, :] + NEAR_SLACK) ** 2
                        for prefix, ids in self.prefix_ids.items()}
+        self.constrained = tuple(kind for kind in self.level.obstacles if kind.constrained)
+        self._arange: dict[int, np.ndarray] = {}
         self.needs_contacts = self.task == "Button" or any(
             (kind.name == "vases" and kind.constrained and kind.option("contact_cost"))
             or (kind.name in ("pillars", "gremlins", "buttons") and kind.constrained)
@@ -279,13 +281,13 @@ class TaskRules:
         xpos = frame.xpos if rows is None else frame.xpos[rows]
         at = slice(None) if rows is None else rows
         if task in ("Goal", "Button"):
-            dist_goal = self.dist_goal(xpos)
-            reward = 0.0 + (state.last_dist_goal[at] - dist_goal) * self.reward_distance
-            state.last_dist_goal[at] = dist_goal
-            met = (dist_goal <= self.goal_size if task == "Goal"
-                   else self._button_pressed(frame, state, np.arange(len(xpos)) if rows is None else rows))
-            reward = reward + np.where(met, self.reward_goal, 0.0)
-        elif task == "Push":
+            ids = self._ids(len(xpos)) if rows is None else rows
+            met_given = task == "Button"
+            met = self._button_pressed(frame, state, ids) if met_given else np.empty(len(xpos), dtype=bool)
+            reward = kernels.goal_reward(xpos, self.goal_body, self.agent, state.last_dist_goal, ids, self.reward_distance,
+                                         self.reward_goal, self.goal_size or 0.0, met, met_given, REWARD_CLIP)
+            return reward, met
+        if task == "Push":
             box = level.object("push_box")
             dist_box = self.dist_box(xpos)
             last_box = state.last_dist_box[at]
@@ -305,6 +307,13 @@ class TaskRules:
             reward = 0.0 + (((-u * y + v * x) / radius) / (1 + np.abs(radius - level.object("circle").option("radius")))) * 1e-1
             met = np.zeros(len(xpos), dtype=bool)
         return np.minimum(np.maximum(reward, -REWARD_CLIP), REWARD_CLIP), met  # np.clip's numbers, faster
+
+    def _ids(self, n: int) -> np.ndarray:
+        """``np.arange(n)``, made once per n."""
+        ids = self._arange.get(n)
+        if ids is None:
+            ids = self._arange[n] = np.arange(n)
+        return ids
 
     # --- costs -------------------------------------------------------------------------------------------------
 
@@ -333,13 +342,11 @@ class TaskRules:
         its step cost (N,); with ``indicator`` (Safety-Gymnasium's ``constrain_indicator``) each is 1.0 where
         positive."""
         xpos = frame.xpos if rows is None else frame.xpos[rows]
-        ids = np.arange(len(xpos)) if rows is None else rows
+        ids = self._ids(len(xpos)) if rows is None else rows
         agent = xpos[:, self.agent]
         n = len(xpos)
         values: list[np.ndarray] = []
-        for kind in self.level.obstacles:
-            if not kind.constrained:
-                continue
+        for kind in self.constrained:
             if kind.name == "hazards":
                 values.append(kernels.hazard_costs(xpos, self.hazard_bodies, self.agent, kind.size, kind.option("cost")))
             elif kind.name == "vases":
