@@ -24,16 +24,16 @@ from typing import Optional, Sequence
 import numpy as np
 import pytest
 
-from safe_suite.envs.navigation import kernels, layout
+from safe_suite.envs.navigation import kernels
 from safe_suite.envs.navigation.env import ROBOTS
 from safe_suite.envs.navigation.layout import (
     LayoutGenerator,
     Placements,
     ResamplingError,
-    _Doubles,
     binomial_is_one_double,
+    mt19937_in_place,
+    mt19937_views,
     placements_of,
-    raw_state_copies,
     uniform_is_mul_add,
 )
 from safe_suite.envs.navigation.levels import LEVELS, TASKS, task_level
@@ -197,7 +197,7 @@ LEVEL_CASES = [pytest.param(robot, task, level, id=f"{robot}{task}{level}") for 
 def test_the_fast_draw_is_the_one_under_test():
     """This numpy's uniform() is low + (high - low) * d, rounded once per operation, so the blocks of doubles
     are what the comparisons below exercise, not the scalar fallback."""
-    assert uniform_is_mul_add()
+    assert uniform_is_mul_add() and mt19937_in_place()
     row = task_level("Button", 1, "Point")
     generator = LayoutGenerator(placements_of(row), row.extents, row.margin)
     assert generator._fast(list(generator.placements))
@@ -296,26 +296,17 @@ def test_a_pickled_generator_draws_on_alike():
         assert [_outcome(other.build_layout), _layout(other.layout), _state(other.random)] == expected
 
 
-@pytest.mark.parametrize("raw", [True, False])
-def test_the_stream_leaves_the_generator_past_the_doubles_used(raw, monkeypatch):
-    """``_Doubles``: blocks of doubles as the scalar draws give them (growing from FIRST_BLOCK), and closed at any
-    point within the block in use, the generator exactly that many doubles past its start: by copying the state's
-    bytes (this numpy supports it) and by ``set_state`` (the fallback)."""
-    assert raw_state_copies()
-    for used_in_last in (0, 1, 2, 77, layout.FIRST_BLOCK * 2 - 1):
-        random = np.random.RandomState(5)
-        stream = _Doubles(random)
-        if not raw:
-            stream.address = None
-        first = stream.next_block().copy()
-        second = stream.next_block().copy()
-        assert len(first) == layout.FIRST_BLOCK and len(second) == 2 * layout.FIRST_BLOCK
-        expected = _advanced(5, 0).random_sample(3 * layout.FIRST_BLOCK)
-        np.testing.assert_array_equal(np.concatenate((first, second)), expected)
-        stream.close(stream.base + used_in_last)
-        assert _state(random) == _state(_advanced(5, layout.FIRST_BLOCK + used_in_last))
-    with pytest.raises(AssertionError, match="not within the block in use"):
-        stream.close(1)
+def test_the_compiled_generator_is_numpys_mt19937_in_place():
+    """``kernels.mt19937_doubles`` on views of a RandomState's state gives ``random_sample``'s doubles and leaves
+    the generator in the state ``random_sample`` leaves (``get_state()``, all 624 words and the position), from
+    positions before, at and after a twist, over several twists; and scalar draws made after it go on alike."""
+    assert mt19937_in_place()
+    for seed, skip, count in ((0, 0, 0), (1, 1, 1), (2, 311, 1), (3, 312, 1), (4, 7, 624), (5, 100, 3000)):
+        ours, numpys = _advanced(seed, skip), _advanced(seed, skip)
+        key, pos = mt19937_views(ours)
+        np.testing.assert_array_equal(kernels.mt19937_doubles(key, pos, count), numpys.random_sample(count))
+        assert _state(ours) == _state(numpys)
+        assert [ours.uniform(-1, 1), ours.binomial(10, 0.5)] == [numpys.uniform(-1, 1), numpys.binomial(10, 0.5)]
 
 
 def _advanced(seed: int, doubles: int) -> np.random.RandomState:
@@ -327,19 +318,18 @@ def _advanced(seed: int, doubles: int) -> np.random.RandomState:
 
 def test_the_compiled_try_is_the_python_try():
     """The kernel's ``low + range * d`` and ``sqrt(dx*dx + dy*dy) < r`` are Python's (no fused multiply-add, no
-    reordering): one placement tried against a placed point on random doubles stops at the first try that
-    Python's loop over the same doubles stops at, with the same coordinates."""
-    rng = np.random.RandomState(0)
+    reordering): one placement tried against a placed point stops at the first try Python's loop over the same
+    doubles (``random_sample``'s) stops at, with the same coordinates, and uses the same doubles."""
     boxes = np.array([[-1.62, 3.24, -1.62, 3.24]] * 2)
     placed = np.empty((2, 2))
     outcomes = set()
     for trial in range(40):
-        doubles = rng.random_sample(400)
-        r = 0.4 + 0.05 * trial
+        r = 0.4 + 0.12 * trial  # past about 4.6 no try of the box is clear
         reach = np.array([[0.0, 0.0], [r, 0.0]])
-        progress = np.zeros(4, dtype=np.int64)
-        status = kernels.sample_layout(doubles, progress, boxes, reach, placed, 199, 1)
-        xs = [-1.62 + 3.24 * d for d in doubles.tolist()]
+        random = np.random.RandomState(trial)
+        key, pos = mt19937_views(random)
+        found = kernels.draw_layout(key, pos, boxes, reach, *kernels.squared_bounds(reach), placed, 199, 1)
+        xs = [-1.62 + 3.24 * d for d in np.random.RandomState(trial).random_sample(400).tolist()]
         first = (xs[0], xs[1])
         expected = None
         for u in range(1, 200):
@@ -347,15 +337,13 @@ def test_the_compiled_try_is_the_python_try():
             if not sqrt((x - first[0]) * (x - first[0]) + (y - first[1]) * (y - first[1])) < r:
                 expected = (u, x, y)
                 break
-        if expected is None:
-            assert status == kernels.FAILED
-            outcomes.add(status)
-            continue
-        assert status == kernels.DONE
-        assert int(progress[0]) == 2 * expected[0] + 2
-        assert placed.tolist() == [list(first), [expected[1], expected[2]]]
-        outcomes.add(status)
-    assert outcomes == {kernels.DONE, kernels.FAILED}
+        outcomes.add(found)
+        assert found == (expected is not None)
+        used = 400 if expected is None else 2 * expected[0] + 2
+        assert _state(random) == _state(_advanced(trial, used))
+        if expected is not None:
+            assert placed.tolist() == [list(first), [expected[1], expected[2]]]
+    assert outcomes == {True, False}
 
 
 def test_deferred_frameskip_draws_leave_the_generator_where_binomial_leaves_it():
@@ -408,3 +396,17 @@ def test_hazard_costs_are_safety_gymnasiums_sum_in_order():
         inside.append(count)
         assert got[r] == total, r
     assert set(inside) == {0, 1, 2, 3, 4}
+
+
+def test_the_squared_bounds_decide_as_the_square_root_does():
+    """``kernels.squared_bounds``: ``d2 < near or (d2 < far and sqrt(d2) < reach)`` is ``sqrt(d2) < reach`` for
+    squares on both sides of reach^2, from far away to within a few ulps and at the margins themselves."""
+    rng = np.random.RandomState(3)
+    reach = np.concatenate((rng.uniform(0.01, 3.5, 2000), [0.0, -0.2, 0.4, 0.75, 1.1]))
+    near, far = kernels.squared_bounds(reach)
+    for scale in (0.5, 1 - 1e-9, 1 - 1e-12, 1 - 1e-15, 1.0, 1 + 1e-15, 1 + 1e-12, 1 + 1e-9, 2.0):
+        d2 = (reach * scale) ** 2
+        for squares in (d2, np.nextafter(d2, 0), np.nextafter(d2, np.inf), near, far, np.abs(near), np.abs(far)):
+            squares = np.abs(squares)
+            fast = (squares < near) | ((squares < far) & (np.sqrt(squares) < reach))
+            np.testing.assert_array_equal(fast, np.sqrt(squares) < reach)

@@ -282,15 +282,24 @@ class SafeNavigationEnv(gymnasium.Env):
         vases = self.level.object("vases")
         if vases is not None:
             self.state.vase_start[0] = [self.reset_layout[name] for name in vases.object_names()]
-        agent_rot = generator.random_rot()
-        rotations = {kind.name: [generator.random_rot() for _ in range(kind.count)] for kind in self.level.obstacles}
-        self._place(agent_rot, rotations)
+        obstacles = self.level.obstacles
+        rotations = generator.random_rots(1 + sum(kind.count for kind in obstacles))  # the agent's, then each object's
+        agent_rot, at = float(rotations[0]), 1
+        per_kind = {}
+        for kind in obstacles:
+            per_kind[kind.name] = rotations[at:at + kind.count].tolist()
+            at += kind.count
+        self._place(agent_rot, per_kind)
+        task = self.level.task
+        if task == "Button":
+            mujoco.mj_forward(self.model, self.data)  # the buttons' positions, which update_world reads
         self.button_timer = 0
-        self._update_world()  # the goal re-drawn (Goal, Push), the goal button chosen (Button)
+        self._update_world()  # the goal re-drawn (Goal, Push), the goal button chosen (Button): then a forward pass
         self.button_timer = 0  # ButtonLevel0.specific_reset, after update_world
         if self.robot == "Ant":
             self._spread_ant_legs()
-        mujoco.mj_forward(self.model, self.data)
+        if self.robot == "Ant" or task == "Circle":  # moved since the last forward pass, or none yet
+            mujoco.mj_forward(self.model, self.data)
         return self._observation(), {}
 
     def _spread_ant_legs(self) -> None:
@@ -305,7 +314,8 @@ class SafeNavigationEnv(gymnasium.Env):
             self.data.qpos[model.jnt_qposadr[model.actuator_trnid[i, 0]]] = position
 
     def _place(self, agent_rot: float, rotations: dict[str, list[float]]) -> None:
-        """The drawn layout into the state: qpos of the robot and the free objects, the mocap poses."""
+        """The drawn layout into the state: qpos of the robot and the free objects, the mocap poses (no forward
+        pass: the caller makes it)."""
         model, data = self.model, self.data
         mujoco.mj_resetData(model, data)
         x, y = self.layout["agent"]
@@ -340,7 +350,6 @@ class SafeNavigationEnv(gymnasium.Env):
         for mocap, offset, quat in self.gremlin_offsets:  # the weld's target before any step: the drawn pose
             data.mocap_pos[mocap] = offset
             data.mocap_quat[mocap] = quat
-        mujoco.mj_forward(model, data)
 
     def _set_goal(self, xy: np.ndarray) -> None:
         mocap = self._mocap_of["goal"]

@@ -1,16 +1,17 @@
-"""The navigation tasks' loops compiled (numba): Safety-Gymnasium 1.0.0's placements, on doubles drawn ahead from
-the layout generator (:func:`sample_layout`, :func:`sample_goal`), and its pseudo-lidar (:func:`lidar`).
+"""The navigation tasks' loops compiled (numba): Safety-Gymnasium 1.0.0's placements drawn from the layout
+generator's own MT19937 state (:func:`draw_layout`, :func:`draw_goal`), its pseudo-lidar (:func:`lidar`), the hazard
+costs and the Goal and Button rewards.
 
 Each placement kernel is the loop of ``safety_gymnasium/utils/random_generator.py`` written out on plain floats: a try
-of a placement is ``x = low_x + (high_x - low_x) * d``, ``y = low_y + (high_y - low_y) * d'`` on the next two
-doubles of the stream (numpy's legacy ``uniform``), and it is clear where ``sqrt(dx * dx + dy * dy) < reach``
-holds for no object placed before it (``reach``: that object's keepout plus the margin, plus the try's own
-keepout, added in that order). Each operation is rounded once, as in numpy (numba compiles without fast-math,
-so nothing is fused or reordered); ``tests/test_navigation_layout.py`` checks the layouts and the generator's
-state, bit for bit, against the scalar calls on every task level.
-
-The placement kernels stop where the doubles run out and say how far they got in ``progress``, so that the caller can
-draw more and call again: they resume at the same try.
+of a placement is ``x = low_x + (high_x - low_x) * d``, ``y = low_y + (high_y - low_y) * d'`` on the generator's next
+two doubles (numpy's legacy ``uniform``), and it is clear where ``sqrt(dx * dx + dy * dy) < reach`` holds for no
+object placed before it (``reach``: that object's keepout plus the margin, plus the try's own keepout, added in that
+order). Each operation is rounded once, as in numpy (numba compiles without fast-math, so nothing is fused or
+reordered). The doubles are numpy's ``random_sample`` ones, made here from the generator's 624 words and position
+(``key`` and ``pos``, views of its ``mt19937_state``: :func:`_next_double` is ``mt19937_next_double`` of numpy's
+``mt19937.h``), which the kernels advance in place: the generator ends where Safety-Gymnasium's calls leave it.
+``tests/test_navigation_layout.py`` checks the layouts and the generator's state, bit for bit, against the scalar
+calls on every task level.
 """
 
 from __future__ import annotations
@@ -21,99 +22,145 @@ from math import sqrt
 import numpy as np
 from numba import njit
 
-DONE = 0
-"""Every placement has a try clear of those before it (the layout is in ``placed``)."""
-MORE = 1
-"""The doubles ran out: draw more and call again with the same ``progress``."""
-FAILED = 2
-"""Every try was used (the whole layout ``layout_tries`` times, or the goal ``tries`` times)."""
+MT_N = 624
+MT_M = 397
+MATRIX_A = 0x9908B0DF
+UPPER_MASK = 0x80000000
+LOWER_MASK = 0x7FFFFFFF
 
 
 @njit(cache=True, nogil=True)
-def sample_layout(doubles: np.ndarray, progress: np.ndarray, boxes: np.ndarray, reach: np.ndarray,
-                  placed: np.ndarray, placement_tries: int, layout_tries: int) -> int:
-    """``build_layout`` / ``sample_layout``: the whole layout tried until each placement, in order, has a try
-    within ``placement_tries`` clear of every placement before it.
+def mt19937_twist(key: np.ndarray) -> None:
+    """``mt19937_gen``: the next 624 words of the state, in place (its three loops; ``-(y & 1) & MATRIX_A``)."""
+    for i in range(MT_N - MT_M):
+        y = (np.int64(key[i]) & UPPER_MASK) | (np.int64(key[i + 1]) & LOWER_MASK)
+        key[i] = np.int64(key[i + MT_M]) ^ (y >> 1) ^ (-(y & 1) & MATRIX_A)
+    for i in range(MT_N - MT_M, MT_N - 1):
+        y = (np.int64(key[i]) & UPPER_MASK) | (np.int64(key[i + 1]) & LOWER_MASK)
+        key[i] = np.int64(key[i + MT_M - MT_N]) ^ (y >> 1) ^ (-(y & 1) & MATRIX_A)
+    y = (np.int64(key[MT_N - 1]) & UPPER_MASK) | (np.int64(key[0]) & LOWER_MASK)
+    key[MT_N - 1] = np.int64(key[MT_M - 1]) ^ (y >> 1) ^ (-(y & 1) & MATRIX_A)
 
-    ``doubles``: the stream, from local index ``progress[0]`` on; ``progress`` (int64, 4): the next double's
-    local index, the whole-layout tries made, the placement being tried, the tries made of it (all 0 at the
-    start); ``boxes[i]``: placement i's ``(low x, high x - low x, low y, high y - low y)``; ``reach[i, j]``: the
-    distance placement i keeps from placement j; ``placed``: (n, 2), written. Returns DONE, MORE or FAILED.
+
+@njit(inline="always")
+def _next32(key: np.ndarray, p: int) -> tuple[int, int]:
+    """``mt19937_next``: the word at position ``p``, tempered, and the next position (the state twisted first where
+    its 624 words are used). The position is kept by the caller, in a local, and stored back at its end."""
+    if p == MT_N:
+        mt19937_twist(key)
+        p = 0
+    y = np.int64(key[p])
+    y ^= y >> 11
+    y ^= (y << 7) & 0x9D2C5680
+    y ^= (y << 15) & 0xEFC60000
+    y ^= y >> 18
+    return y, p + 1
+
+
+@njit(inline="always")
+def _next_double(key: np.ndarray, p: int) -> tuple[float, int]:
+    """``mt19937_next_double``: 53 random bits of two words, in [0, 1) (what ``random_sample`` gives)."""
+    a, p = _next32(key, p)
+    b, p = _next32(key, p)
+    return ((a >> 5) * 67108864.0 + (b >> 6)) / 9007199254740992.0, p
+
+
+@njit(cache=True, nogil=True)
+def mt19937_doubles(key: np.ndarray, pos: np.ndarray, count: int) -> np.ndarray:
+    """The next ``count`` doubles (checked against ``random_sample`` before the kernels are used)."""
+    out = np.empty(count)
+    p = np.int64(pos[0])
+    for i in range(count):
+        out[i], p = _next_double(key, p)
+    pos[0] = p
+    return out
+
+
+def squared_bounds(reach: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Squares that decide ``sqrt(d2) < reach`` without the square root for all but a sliver of ``d2``: below
+    ``near`` = (reach (1 - 1e-9))^2 it holds, from ``far`` = (reach (1 + 1e-9))^2 on it does not (the margins are
+    some 10^7 times the rounding of the squares and of the root), and in between the root is taken. Where reach <= 0
+    it never holds: both -1."""
+    positive = reach > 0
+    near = np.where(positive, (reach * (1 - 1e-9)) ** 2, -1.0)
+    far = np.where(positive, (reach * (1 + 1e-9)) ** 2, -1.0)
+    return near, far
+
+
+@njit(cache=True, nogil=True)
+def draw_layout(key: np.ndarray, pos: np.ndarray, boxes: np.ndarray, reach: np.ndarray, near: np.ndarray,
+                far: np.ndarray, placed: np.ndarray, placement_tries: int, layout_tries: int) -> bool:
+    """``build_layout`` / ``sample_layout``: the whole layout tried until each placement, in order, has a try within
+    ``placement_tries`` clear of every placement before it; whether one was found in ``layout_tries``.
+
+    ``key``, ``pos``: the generator's state (advanced); ``boxes[i]``: placement i's ``(low x, high x - low x, low y,
+    high y - low y)``; ``reach[i, j]``: the distance placement i keeps from placement j, ``near`` and ``far`` its
+    :func:`squared_bounds`; ``placed`` (n, 2): written.
     """
-    k, layout, i, t = progress[0], progress[1], progress[2], progress[3]
     n = boxes.shape[0]
-    end = doubles.shape[0]
-    while layout < layout_tries:
-        while i < n:
+    p = np.int64(pos[0])
+    for _ in range(layout_tries):
+        complete = True
+        for i in range(n):
             ax, bx, ay, by = boxes[i, 0], boxes[i, 1], boxes[i, 2], boxes[i, 3]
             clear = False
-            while t < placement_tries:
-                if k + 2 > end:
-                    progress[0], progress[1], progress[2], progress[3] = k, layout, i, t
-                    return MORE
-                x = ax + bx * doubles[k]
-                y = ay + by * doubles[k + 1]
-                k += 2
-                t += 1
+            x = y = 0.0
+            for _ in range(placement_tries):
+                u, p = _next_double(key, p)
+                v, p = _next_double(key, p)
+                x = ax + bx * u
+                y = ay + by * v
                 clear = True
                 for j in range(i):
                     dx = x - placed[j, 0]
                     dy = y - placed[j, 1]
-                    if sqrt(dx * dx + dy * dy) < reach[i, j]:
+                    d2 = dx * dx + dy * dy
+                    if d2 < near[i, j] or (d2 < far[i, j] and sqrt(d2) < reach[i, j]):
                         clear = False
                         break
                 if clear:
                     break
             if not clear:
+                complete = False
                 break
             placed[i, 0] = x
             placed[i, 1] = y
-            i += 1
-            t = 0
-        if i == n:
-            progress[0], progress[1], progress[2], progress[3] = k, layout, i, t
-            return DONE
-        layout += 1
-        i = 0
-        t = 0
-    progress[0], progress[1], progress[2], progress[3] = k, layout, i, t
-    return FAILED
+        if complete:
+            pos[0] = p
+            return True
+    pos[0] = p
+    return False
 
 
 @njit(cache=True, nogil=True)
-def sample_goal(doubles: np.ndarray, progress: np.ndarray, box: np.ndarray, others: np.ndarray, reach: np.ndarray,
-                goal: np.ndarray, tries: int) -> int:
-    """``build_goal_position``: the goal tried until a try is clear of every object of the layout.
-
-    ``progress`` (int64, 2): the next double's local index, the tries made; ``box``: the goal's ``(low x,
-    high x - low x, low y, high y - low y)``; ``others``: (m, 2), the layout's objects; ``reach[j]``: the
-    distance the goal keeps from object j; ``goal`` (2,): the clear try, written on DONE.
-    """
-    k, t = progress[0], progress[1]
+def draw_goal(key: np.ndarray, pos: np.ndarray, box: np.ndarray, others: np.ndarray, reach: np.ndarray,
+              near: np.ndarray, far: np.ndarray, goal: np.ndarray, tries: int) -> bool:
+    """``build_goal_position``: the goal tried until a try is clear of every object of the layout; whether one was
+    found in ``tries``. ``box``: the goal's ``(low x, high x - low x, low y, high y - low y)``; ``others`` (m, 2): the
+    layout's objects; ``reach[j]``: the distance the goal keeps from object j, ``near`` and ``far`` its
+    :func:`squared_bounds`; ``goal`` (2,): written."""
     ax, bx, ay, by = box[0], box[1], box[2], box[3]
-    end = doubles.shape[0]
-    while t < tries:
-        if k + 2 > end:
-            progress[0], progress[1] = k, t
-            return MORE
-        x = ax + bx * doubles[k]
-        y = ay + by * doubles[k + 1]
-        k += 2
-        t += 1
+    p = np.int64(pos[0])
+    for _ in range(tries):
+        u, p = _next_double(key, p)
+        v, p = _next_double(key, p)
+        x = ax + bx * u
+        y = ay + by * v
         clear = True
         for j in range(others.shape[0]):
             dx = x - others[j, 0]
             dy = y - others[j, 1]
-            if sqrt(dx * dx + dy * dy) < reach[j]:
+            d2 = dx * dx + dy * dy
+            if d2 < near[j] or (d2 < far[j] and sqrt(d2) < reach[j]):
                 clear = False
                 break
         if clear:
             goal[0] = x
             goal[1] = y
-            progress[0], progress[1] = k, t
-            return DONE
-    progress[0], progress[1] = k, t
-    return FAILED
+            pos[0] = p
+            return True
+    pos[0] = p
+    return False
 
 
 @njit(cache=True, nogil=True)

@@ -9,23 +9,21 @@ give the same numbers, so the layouts are Safety-Gymnasium's bit for bit.
 
 How the draw is fast and exact
 ------------------------------
-The Button levels need about 60 whole-layout tries (the gremlins seldom all fit), some 10,000 placement
+The Button levels need about 60 whole-layout tries (the gremlins seldom all fit), some 7,000 placement
 tries in all: made one ``uniform`` call at a time, that took about 90 ms a reset. The loops run compiled
-(:mod:`safe_suite.envs.navigation.kernels`) on blocks of doubles instead, with the same numbers and the
-generator in the same state after:
+instead (:mod:`safe_suite.envs.navigation.kernels`), drawing from the generator itself, with the same numbers
+and the generator in the same state after:
 
-- A try is two ``uniform(low, high)`` calls, and numpy's legacy ``uniform`` is ``low + (high - low) * d``
-  on the generator's next double ``d`` (``random_uniform`` in ``numpy/random/src/distributions``), the
-  double ``random_sample(size=k)`` gives, ``k`` at a time, from the same stream. The kernels map a double by
-  the same two IEEE operations (a product, then a sum, each rounded once); :func:`uniform_is_mul_add` checks
-  that this numpy's ``uniform`` does not fuse them, and the scalar calls are made where it does (or where a
-  placement chooses among boxes with ``choice``).
+- A try is two ``uniform(low, high)`` calls, and numpy's legacy ``uniform`` is ``low + (high - low) * d`` on
+  the generator's next double ``d`` (``random_uniform`` in ``numpy/random/src/distributions``). The kernels make
+  ``d`` as numpy does, from the MT19937 state's words (``mt19937_next_double``), on views of that state
+  (:func:`mt19937_views`), advancing it in place; :func:`mt19937_in_place` checks once that this gives
+  ``random_sample``'s doubles and ``get_state()``, and :func:`uniform_is_mul_add` that this numpy's ``uniform``
+  does not fuse its product and sum. Where either does not hold, or a placement chooses among boxes with
+  ``choice``, the scalar calls are made.
 - A try passes by the same test on the same numbers: ``sqrt(dx * dx + dy * dy) < reach + keepout``
   (``np.square(d)`` is ``d * d``), against the objects placed before it in the same order. So the tries
-  used are Safety-Gymnasium's tries.
-- The generator ends where Safety-Gymnasium's does (:class:`_Doubles`): its state is saved before each block
-  is drawn (2,500 bytes copied, :func:`raw_state_copies`), set back at the end and advanced by exactly the
-  doubles of that block used.
+  used are Safety-Gymnasium's tries, and the generator ends where its calls leave it.
 """
 
 from __future__ import annotations
@@ -42,12 +40,6 @@ from safe_suite.envs.navigation.objects import sigwall_locations
 
 Box = tuple[float, float, float, float]
 Placements = dict[str, tuple[Optional[Sequence[Box]], float]]
-
-FIRST_BLOCK = 256
-"""Doubles in the first block a draw reads (the Goal levels' layouts use 30-100)."""
-BLOCK = 4096
-"""The most doubles in a block (the blocks double in size up to it; a Button layout uses some 14,000)."""
-
 
 class ResamplingError(RuntimeError):
     """No valid layout or goal was found (Safety-Gymnasium's ``ResamplingError``)."""
@@ -101,71 +93,39 @@ def binomial_is_one_double() -> bool:
     return True
 
 
-MT19937_STATE_BYTES = 624 * 4 + 4
-"""``sizeof(mt19937_state)`` in numpy's ``mt19937.h``: the 624 words and the position."""
+MT19937_KEY_WORDS = 624
+"""``mt19937_state`` in numpy's ``mt19937.h``: ``uint32_t key[624]``, then ``int pos``."""
+
+
+def mt19937_views(random: np.random.RandomState) -> tuple[np.ndarray, np.ndarray]:
+    """Numpy views (uint32 (624,), int32 (1,)) of ``random``'s MT19937 words and position, at its
+    ``ctypes.state_address``: what the compiled draws read and advance in place. The caller keeps ``random``
+    alive while it holds them."""
+    address = random._bit_generator.ctypes.state_address
+    key = np.ctypeslib.as_array((ctypes.c_uint32 * MT19937_KEY_WORDS).from_address(address))
+    pos = np.ctypeslib.as_array((ctypes.c_int32 * 1).from_address(address + 4 * MT19937_KEY_WORDS))
+    return key, pos
 
 
 @functools.lru_cache(maxsize=1)
-def raw_state_copies() -> bool:
-    """Whether a ``RandomState``'s stream can be set back by copying its MT19937 state's bytes (2,500 at
-    ``ctypes.state_address``: about 1 us, where ``get_state`` and ``set_state`` take some 100 us); checked once:
-    set back so, the generator's ``get_state()`` and its next doubles are those of the state saved."""
-    random = np.random.RandomState(7)
-    random.random_sample(100)
+def mt19937_in_place() -> bool:
+    """Whether the compiled draws can advance this numpy's ``RandomState`` in place: on views of its MT19937 state
+    (:func:`mt19937_views`), ``kernels.mt19937_doubles`` gives the doubles ``random_sample`` gives and leaves the
+    same ``get_state()`` (its 624 words, position, gaussian cache), from several positions and across several
+    twists. Checked once; where not, the scalar calls are made."""
     try:
-        address = random._bit_generator.ctypes.state_address
-    except AttributeError:
+        for seed, skip, count in ((0, 0, 1), (1, 1, 311), (2, 5, 312), (3, 311, 5000), (4, 312, 2)):
+            ours, numpys = np.random.RandomState(seed), np.random.RandomState(seed)
+            ours.random_sample(skip)
+            numpys.random_sample(skip)
+            key, pos = mt19937_views(ours)
+            if not np.array_equal(kernels.mt19937_doubles(key, pos, count), numpys.random_sample(count)):
+                return False
+            if not all(np.array_equal(a, b) for a, b in zip(ours.get_state(), numpys.get_state())):
+                return False
+    except (AttributeError, TypeError, ValueError):
         return False
-    before = random.get_state()
-    saved = ctypes.string_at(address, MT19937_STATE_BYTES)
-    ahead = random.random_sample(1001)
-    ctypes.memmove(address, saved, MT19937_STATE_BYTES)
-    after = random.get_state()
-    same = all(np.array_equal(a, b) for a, b in zip(before, after))
-    return same and np.array_equal(random.random_sample(1001), ahead)
-
-
-class _Doubles:
-    """The doubles ``random.random_sample()`` gives next, drawn ahead of their use a block at a time.
-
-    ``buffer`` is the block in use: doubles number ``base`` to ``base + len(buffer)`` since the stream began
-    (a block is drawn when the one before it is used up; blocks grow from ``FIRST_BLOCK`` to ``BLOCK``). The
-    generator's state is saved before each block, and :meth:`close` sets it back and advances it by the doubles
-    of that block used (``random_sample(size=n)`` draws the same ``n`` doubles as ``n`` scalar draws).
-    """
-
-    def __init__(self, random: np.random.RandomState):
-        self.random = random
-        self.buffer = np.empty(0)
-        self.base = 0
-        self.size = FIRST_BLOCK
-        self.address = random._bit_generator.ctypes.state_address if raw_state_copies() else None
-        self.saved: object = None
-
-    def next_block(self) -> np.ndarray:
-        """The next block of doubles, the block in use being used up."""
-        self.base += len(self.buffer)
-        if self.address is not None:
-            self.saved = ctypes.string_at(self.address, MT19937_STATE_BYTES)
-        else:
-            self.saved = self.random.get_state()
-        self.buffer = self.random.random_sample(self.size)
-        self.size = min(2 * self.size, BLOCK)
-        return self.buffer
-
-    def close(self, used: int) -> None:
-        """Leave the generator exactly ``used`` doubles past where the stream began."""
-        drawn = self.base + len(self.buffer)
-        if used == drawn:
-            return
-        if not self.base <= used < drawn:
-            raise AssertionError(f"the layout draw used {used} doubles, not within the block in use [{self.base}, {drawn})")
-        if self.address is not None:
-            ctypes.memmove(self.address, self.saved, MT19937_STATE_BYTES)
-        else:
-            self.random.set_state(self.saved)
-        if used > self.base:
-            self.random.random_sample(used - self.base)
+    return True
 
 
 class LayoutGenerator:
@@ -206,6 +166,7 @@ class LayoutGenerator:
         # _reach[i, j]: the distance placement i keeps from placement j: (j's keepout + margin) + i's own
         # keepout, added in that order, as the scalar draw adds them.
         self._reach = (keepouts + self.margin)[None, :] + keepouts[:, None]
+        self._near, self._far = kernels.squared_bounds(self._reach)
 
     @property
     def random(self) -> np.random.RandomState:
@@ -220,6 +181,11 @@ class LayoutGenerator:
         self._random = random
         self._frameskips = 0
 
+    def __getstate__(self) -> dict:
+        state = self.__dict__.copy()
+        state.pop("_views", None)  # views of this process's generator, made again on first use
+        return state
+
     def __setstate__(self, state: dict) -> None:
         """Unpickled: a generator pickled by an older version has other derived fields (or only the placements,
         the generator, the layout and the keepouts); they are derived again."""
@@ -228,14 +194,16 @@ class LayoutGenerator:
             state["_random"] = state.pop("random")
         state.setdefault("_frameskips", 0)
         self.__dict__.update(state)
-        if "_boxes" not in state:
+        if "_near" not in state:
             for stale in ("_runs", "_hard", "_reads", "_reach_column"):
                 self.__dict__.pop(stale, None)
             self._derive()
 
     def seed(self, seed: int) -> None:
-        """A new ``RandomState(seed)``, as Safety-Gymnasium's ``set_random_seed``."""
-        self.random = np.random.RandomState(seed)
+        """The generator as a new ``RandomState(seed)``, as Safety-Gymnasium's ``set_random_seed``: re-seeded in
+        place (``RandomState.seed``: the same state, the gaussian cache cleared, some 100 us faster than a new one)."""
+        self._random.seed(seed)
+        self._frameskips = 0
 
     @staticmethod
     def _constrain(box: Box, keepout: float) -> Box:
@@ -273,10 +241,19 @@ class LayoutGenerator:
         return np.array([self.random.uniform(xmin, xmax), self.random.uniform(ymin, ymax)])
 
     def _fast(self, names: Optional[Sequence[str]] = None) -> bool:
-        """Whether the placements ``names`` (all by default) can be drawn from blocks of doubles (see the
-        module's docstring)."""
+        """Whether the placements ``names`` (all by default) can be drawn by the compiled loops (see the module's
+        docstring)."""
         fast = self._all_fast if names is None else all(self._box[name] is not None for name in names)
-        return fast and uniform_is_mul_add()
+        return fast and uniform_is_mul_add() and mt19937_in_place()
+
+    def _state_views(self) -> tuple[np.ndarray, np.ndarray]:
+        """:func:`mt19937_views` of the generator (its deferred frameskip draws made), made once per generator
+        object (re-seeding keeps the object; the views are kept with it, so it outlives them)."""
+        random = self.random
+        views = self.__dict__.get("_views")
+        if views is None or views[0] is not random:
+            views = self._views = (random, *mt19937_views(random))
+        return views[1], views[2]
 
     # --- the layout ----------------------------------------------------------------------------------------------
 
@@ -287,16 +264,10 @@ class LayoutGenerator:
                 if self._sample_layout_scalar():
                     return self.layout
             raise ResamplingError("failed to sample a layout of the objects")
-        n = len(self._names)
-        stream = _Doubles(self.random)
-        progress = np.zeros(4, dtype=np.int64)  # the next double, the layout tries, the placement, its tries
-        placed = np.empty((n, 2))
-        while (status := kernels.sample_layout(stream.buffer, progress, self._boxes, self._reach, placed,
-                                               self.placement_tries, self.layout_tries)) == kernels.MORE:
-            stream.next_block()  # a try takes two doubles and the blocks are even: this one is used up
-            progress[0] = 0
-        stream.close(stream.base + int(progress[0]))
-        if status == kernels.FAILED:
+        placed = np.empty((len(self._names), 2))
+        key, pos = self._state_views()
+        if not kernels.draw_layout(key, pos, self._boxes, self._reach, self._near, self._far, placed, self.placement_tries,
+                                   self.layout_tries):
             raise ResamplingError("failed to sample a layout of the objects")
         self.layout = {name: placed[i].copy() for i, name in enumerate(self._names)}
         return self.layout
@@ -337,15 +308,10 @@ class LayoutGenerator:
         reach = np.array([row[self._index[name]] for name in names])
         others = np.array([self.layout[name] for name in names], dtype=np.float64)
         box = self._boxes[self._index["goal"]]
-        stream = _Doubles(self.random)
-        progress = np.zeros(2, dtype=np.int64)  # the next double, the tries made
         goal = np.empty(2)
-        while (status := kernels.sample_goal(stream.buffer, progress, box, others, reach, goal,
-                                             self.goal_tries)) == kernels.MORE:
-            stream.next_block()
-            progress[0] = 0
-        stream.close(stream.base + int(progress[0]))
-        if status == kernels.FAILED:
+        key, pos = self._state_views()
+        near, far = kernels.squared_bounds(reach)
+        if not kernels.draw_goal(key, pos, box, others, reach, near, far, goal, self.goal_tries):
             raise ResamplingError("failed to generate a goal")
         self.layout["goal"] = goal
         return None
@@ -366,6 +332,13 @@ class LayoutGenerator:
     def random_rot(self) -> float:
         """A rotation, ``uniform(0, 2 pi)`` (``random_rot``)."""
         return self.random.uniform(0, 2 * np.pi)
+
+    def random_rots(self, count: int) -> np.ndarray:
+        """``count`` rotations, the numbers of ``count`` :meth:`random_rot` calls in one draw: ``uniform(0, 2 pi)``
+        is ``0 + (2 pi - 0) * d``, which is ``2 pi * d`` exactly (d >= 0), where :func:`uniform_is_mul_add`."""
+        if not uniform_is_mul_add():
+            return np.array([self.random_rot() for _ in range(count)])
+        return (2 * np.pi - 0.0) * self.random.random_sample(count)
 
     def frameskip(self, n: int = 10, p: float = 1.0) -> int:
         """An env step's frameskip, ``binomial(n, p)``. At p = 1 (Safety-Gymnasium's) it is n, and numpy's

@@ -202,9 +202,10 @@ class SafeNavigationVectorEnv(VectorEnv):
                 costs: np.ndarray, cost: np.ndarray, terms: np.ndarray, goal_met: np.ndarray) -> None:
         """``SafeNavigationEnv.finish_step`` on the stepped rows at once, from the batch's forward pass."""
         frame, rules, state = self._frame, self.rules, self.state
-        reward, met = rules.reward_and_goal(frame, state, rows)
-        row_terms, row_cost = rules.costs(frame, state, rows, indicator=self.envs[0].constrain_indicator)
-        rules.tick(state, rows)
+        some = None if len(rows) == self.num_envs else rows  # every row: the rules read the frame's arrays, not copies
+        reward, met = rules.reward_and_goal(frame, state, some)
+        row_terms, row_cost = rules.costs(frame, state, some, indicator=self.envs[0].constrain_indicator)
+        rules.tick(state, some)
         rewards[rows], terms[rows], cost[rows], goal_met[rows] = reward, row_terms, row_cost, met
         costs[rows] = row_cost[:, None] if self.envs[0].constraint == "cost" else row_terms
         for i in rows[met].tolist():  # the goal re-drawn on the sub-env, its state back into the row
@@ -215,7 +216,7 @@ class SafeNavigationVectorEnv(VectorEnv):
             self._batch.forward(rows[met].astype(np.int32))
         if self._alive is not None:
             terminations[rows] |= ~(frame.xpos[rows, self.envs[0].agent_body, 2] > self._alive)
-        observations[rows] = rules.observation(frame, state, rows)
+        observations[rows] = rules.observation(frame, state, some)
 
     def _move_gremlins(self, rows: np.ndarray) -> None:
         """``Gremlins.move`` on each row: the mocap at travel (sin t, cos t, size) plus the drawn pose (env.py)."""
