@@ -243,7 +243,7 @@ def run_navigation_table(rounds: int, scale: float, clock: Callable[[], float], 
         single, physics = by_name[f"{name} single env"], by_name[f"{name} physics (mj_step x10 + mj_forward)"]
         reset = median_reset_ms(env_id, clock=clock)
         if sg_python:
-            sg_reset, sg = safety_gymnasium_speed(sg_python, env_id, max(1000, steps // 2), max(1, rounds // 2),
+            sg_reset, sg = safety_gymnasium_speed(sg_python, env_id, max(1000, steps), rounds,
                                                   "cpu" if clock is time.process_time else "wall")
             # The ceiling: the speedup of an env that spent no time but the physics (and its resets, none here).
             sg_text = f"{sg_reset:>11,.0f} {sg:>6,.0f} {single / sg:>6.1f} {physics / sg:>7.1f}"
