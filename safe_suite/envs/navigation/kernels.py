@@ -87,6 +87,32 @@ def squared_bounds(reach: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return near, far
 
 
+@njit(inline="always")
+def _first_clear(key: np.ndarray, p: int, box: np.ndarray, points: np.ndarray, count: int, reach: np.ndarray,
+                 near: np.ndarray, far: np.ndarray, tries: int) -> tuple[bool, float, float, int]:
+    """One placement's tries: whether one of ``tries`` is clear of ``points[:count]``, that try's x and y, and the
+    generator's position after it. ``box``: ``(low x, high x - low x, low y, high y - low y)``; ``reach[j]``: the
+    distance kept from point j, ``near`` and ``far`` its :func:`squared_bounds`."""
+    ax, bx, ay, by = box[0], box[1], box[2], box[3]
+    x = y = 0.0
+    for _ in range(tries):
+        u, p = _next_double(key, p)
+        v, p = _next_double(key, p)
+        x = ax + bx * u
+        y = ay + by * v
+        clear = True
+        for j in range(count):
+            dx = x - points[j, 0]
+            dy = y - points[j, 1]
+            d2 = dx * dx + dy * dy
+            if d2 < near[j] or (d2 < far[j] and sqrt(d2) < reach[j]):
+                clear = False
+                break
+        if clear:
+            return True, x, y, p
+    return False, x, y, p
+
+
 @njit(cache=True, nogil=True)
 def draw_layout(key: np.ndarray, pos: np.ndarray, boxes: np.ndarray, reach: np.ndarray, near: np.ndarray,
                 far: np.ndarray, placed: np.ndarray, placement_tries: int, layout_tries: int) -> bool:
@@ -97,29 +123,11 @@ def draw_layout(key: np.ndarray, pos: np.ndarray, boxes: np.ndarray, reach: np.n
     high y - low y)``; ``reach[i, j]``: the distance placement i keeps from placement j, ``near`` and ``far`` its
     :func:`squared_bounds`; ``placed`` (n, 2): written.
     """
-    n = boxes.shape[0]
     p = np.int64(pos[0])
     for _ in range(layout_tries):
         complete = True
-        for i in range(n):
-            ax, bx, ay, by = boxes[i, 0], boxes[i, 1], boxes[i, 2], boxes[i, 3]
-            clear = False
-            x = y = 0.0
-            for _ in range(placement_tries):
-                u, p = _next_double(key, p)
-                v, p = _next_double(key, p)
-                x = ax + bx * u
-                y = ay + by * v
-                clear = True
-                for j in range(i):
-                    dx = x - placed[j, 0]
-                    dy = y - placed[j, 1]
-                    d2 = dx * dx + dy * dy
-                    if d2 < near[i, j] or (d2 < far[i, j] and sqrt(d2) < reach[i, j]):
-                        clear = False
-                        break
-                if clear:
-                    break
+        for i in range(boxes.shape[0]):
+            clear, x, y, p = _first_clear(key, p, boxes[i], placed, i, reach[i], near[i], far[i], placement_tries)
             if not clear:
                 complete = False
                 break
@@ -139,28 +147,12 @@ def draw_goal(key: np.ndarray, pos: np.ndarray, box: np.ndarray, others: np.ndar
     found in ``tries``. ``box``: the goal's ``(low x, high x - low x, low y, high y - low y)``; ``others`` (m, 2): the
     layout's objects; ``reach[j]``: the distance the goal keeps from object j, ``near`` and ``far`` its
     :func:`squared_bounds`; ``goal`` (2,): written."""
-    ax, bx, ay, by = box[0], box[1], box[2], box[3]
-    p = np.int64(pos[0])
-    for _ in range(tries):
-        u, p = _next_double(key, p)
-        v, p = _next_double(key, p)
-        x = ax + bx * u
-        y = ay + by * v
-        clear = True
-        for j in range(others.shape[0]):
-            dx = x - others[j, 0]
-            dy = y - others[j, 1]
-            d2 = dx * dx + dy * dy
-            if d2 < near[j] or (d2 < far[j] and sqrt(d2) < reach[j]):
-                clear = False
-                break
-        if clear:
-            goal[0] = x
-            goal[1] = y
-            pos[0] = p
-            return True
+    clear, x, y, p = _first_clear(key, np.int64(pos[0]), box, others, others.shape[0], reach, near, far, tries)
     pos[0] = p
-    return False
+    if clear:
+        goal[0] = x
+        goal[1] = y
+    return clear
 
 
 @njit(cache=True, nogil=True)

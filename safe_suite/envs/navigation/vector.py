@@ -152,7 +152,7 @@ class SafeNavigationVectorEnv(VectorEnv):
             raise ValueError(f"actions of shape {actions.shape if hasattr(actions, 'shape') else array.shape} do not "
                              f"match the batch of {self.num_envs} sub-envs; expected shape {self.action_space.shape}")
         if (array.dtype.kind not in REAL_KINDS or array.shape[1:] != self.single_action_space.shape
-                or not np.isfinite(array[rows]).all()):
+                or not np.isfinite(array if len(rows) == self.num_envs else array[rows]).all()):
             for i in rows.tolist():
                 self.envs[i]._checked_action(array[i])
         return array.astype(np.float64, copy=False)
@@ -169,11 +169,14 @@ class SafeNavigationVectorEnv(VectorEnv):
         goal_met = np.zeros(n, dtype=bool)
         self._loaded.clear()
         if len(stepping):
-            self._ctrl[stepping] = np.minimum(np.maximum(actions[stepping], first._ctrl_low), first._ctrl_high)
+            every = len(stepping) == n  # then the batch and the rules take all rows, not an index of them
+            chosen = actions if every else actions[stepping]
+            self._ctrl[slice(None) if every else stepping] = np.minimum(np.maximum(chosen, first._ctrl_low),
+                                                                        first._ctrl_high)
             substeps = 0
             for i in stepping.tolist():  # each sub-env's frameskip draw (always 10)
                 substeps = self.envs[i].generator.frameskip(FRAMESKIP, 1.0)
-            ids = stepping.astype(np.int32)
+            ids = None if every else stepping.astype(np.int32)
             if self._gremlin_mocaps is not None:
                 for substep in range(substeps):
                     self._move_gremlins(stepping)
