@@ -304,14 +304,13 @@ class LayoutGenerator:
         if not self.layout or not self._fast(["goal"]):
             return self._sample_goal_scalar()
         names = list(self.layout)
-        row = self._reach[self._index["goal"]]
-        reach = np.array([row[self._index[name]] for name in names])
+        goal_row = self._index["goal"]
+        columns = [self._index[name] for name in names]
         others = np.array([self.layout[name] for name in names], dtype=np.float64)
-        box = self._boxes[self._index["goal"]]
         goal = np.empty(2)
         key, pos = self._state_views()
-        near, far = kernels.squared_bounds(reach)
-        if not kernels.draw_goal(key, pos, box, others, reach, near, far, goal, self.goal_tries):
+        if not kernels.draw_goal(key, pos, self._boxes[goal_row], others, self._reach[goal_row, columns],
+                                 self._near[goal_row, columns], self._far[goal_row, columns], goal, self.goal_tries):
             raise ResamplingError("failed to generate a goal")
         self.layout["goal"] = goal
         return None
