@@ -34,7 +34,7 @@ import statistics
 import time
 import warnings
 from dataclasses import dataclass, field
-from typing import Callable
+from typing import Callable, Optional
 
 import gymnasium
 import mujoco
@@ -58,11 +58,13 @@ class Candidate:
     name: str
     steps: int
     """Env steps per round (a vector step of N envs counts N)."""
-    run: Callable[[], None]
-    """Runs one round of ``steps`` env steps."""
+    run: Callable[[], Optional[float]]
+    """Runs one round of ``steps`` env steps (and returns its seconds where ``self_timed``)."""
     rates: list[float]
     setup: Callable[[], None] | None = None
     """Runs before each round, outside the clock (a replayed round's seeded reset)."""
+    self_timed: bool = False
+    """``run`` times itself and returns the seconds: a round run in another process, on that process's clock."""
 
     @property
     def median(self) -> float:
@@ -225,8 +227,10 @@ def measure(groups: list[tuple[str, list[Candidate]]], rounds: int,
             if candidate.setup is not None:
                 candidate.setup()
             start = clock()
-            candidate.run()
-            candidate.rates.append(candidate.steps / (clock() - start))
+            seconds = candidate.run()
+            if not candidate.self_timed:
+                seconds = clock() - start
+            candidate.rates.append(candidate.steps / seconds)
 
 
 def ratio_lines(groups: list[tuple[str, list[Candidate]]]) -> list[str]:

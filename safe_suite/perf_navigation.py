@@ -1,12 +1,14 @@
 """``safe-suite perf --tables navigation``: the navigation tasks' speed beside Safety-Gymnasium 1.0.0 and the physics.
 
 Single env (PointGoal1, CarGoal1, PointButton1, PointPush1, DoggoGoal1): env steps/s through
-``gymnasium.make`` on uniform random actions, resets included (1,000-step episodes), and the median
+``gymnasium.make`` on uniform random actions, resets included (rounds of whole 1,000-step episodes), and the median
 reset, beside Safety-Gymnasium 1.0.0's ``Safety...`` twin measured the same way in its own interpreter
 (``--sg-python``: a venv made by ``../shared/reference/safety-gymnasium/install.sh``; it needs
-gymnasium 0.28 and mujoco 2.3, so it runs as a subprocess in the same command), and beside the
+gymnasium 0.28 and mujoco 2.3, so it runs as a worker subprocess, one per task, kept running so that
+its rounds interleave with the suite's and are timed on the same clock in the worker), and beside the
 physics alone: ``mj_step`` ten times and ``mj_forward`` per env step on the same model from the same
-state, the fastest any env of the task can step on one core.
+state, the fastest any env of the task can step on one core (and the same of Safety-Gymnasium's
+world model in its mujoco 2.3.3: "SG phys").
 
 Batched env (1, 16 and 64 sub-envs, ``vector_entry_point``, one thread): env steps/s beside the physics
 limit, a bare ``mujoco.batch.Batch`` of the same model stepping the env's own controls ten substeps a
@@ -23,6 +25,7 @@ from __future__ import annotations
 import statistics
 import subprocess
 import sys
+import tempfile
 import time
 import warnings
 from typing import Any, Callable, NamedTuple, Optional
@@ -32,7 +35,7 @@ import mujoco
 import numpy as np
 
 import safe_suite  # noqa: F401  (registers the ids)
-from safe_suite.envs.navigation.rules import gremlin_targets
+from safe_suite.envs.navigation.rules import gremlin_moves
 from safe_suite.perf import Candidate, measure
 
 NAVIGATION_TASKS = ("SafePointGoal1-v0", "SafeCarGoal1-v0", "SafePointButton1-v0", "SafePointPush1-v0",
@@ -41,32 +44,114 @@ NAVIGATION_ENV_COUNTS = (1, 16, 64)
 SINGLE_GOAL = 10.0  # the single env / Safety-Gymnasium 1.0.0's, resets included
 BATCHED_GOAL = 0.80  # the batched env / the physics limit
 BATCHED_EPISODE = 250  # steps: episodes cut short so that each round restarts sub-envs
+EPISODE = 1000  # steps: the single env's (and Safety-Gymnasium's) time limit; its rounds are whole episodes
 STATE = mujoco.mjtState.mjSTATE_INTEGRATION
 
-SG_SNIPPET = """
+SG_WORKER = """
 import statistics, sys, time, warnings
 import numpy as np
 warnings.filterwarnings("ignore")
-import safety_gymnasium
-env_id, steps, rounds = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
-clock = time.process_time if sys.argv[4] == "cpu" else time.perf_counter
+import mujoco, safety_gymnasium
+env_id, steps, clock = sys.argv[1], int(sys.argv[2]), time.process_time if sys.argv[3] == "cpu" else time.perf_counter
 env = safety_gymnasium.make(env_id)
 env.reset(seed=0)
-resets = []
-for seed in range(3):
-    start = clock(); env.reset(seed=seed); resets.append(clock() - start)
 actions = np.random.default_rng(0).uniform(-1, 1, (steps, env.action_space.shape[0]))
-rates = []
-for _ in range(rounds):
+world = env.unwrapped.task.world
+model, data = world.model, world.data
+low, high = model.actuator_ctrlrange.T
+controls = np.clip(actions, low, high)
+saved = {key: getattr(data, key).copy() for key in ("qpos", "qvel", "act", "qacc_warmstart", "mocap_pos", "mocap_quat")}
+saved_time = data.time
+
+def restore():
+    for key, value in saved.items():
+        getattr(data, key)[:] = value
+    data.time = saved_time
+
+def env_round():
     env.reset(seed=0)
     start = clock()
     for action in actions:
         *_, terminated, truncated, _ = env.step(action)
         if terminated or truncated:
             env.reset()
-    rates.append(steps / (clock() - start))
-print(1e3 * statistics.median(resets), statistics.median(rates))
+    return clock() - start
+
+def physics_round():  # the suite's physics round: mj_step x10 + mj_forward, the state restored every 1,000 steps
+    restore()
+    start = clock()
+    for t, control in enumerate(controls):
+        data.ctrl[:] = control
+        for _ in range(10):
+            mujoco.mj_step(model, data)
+        mujoco.mj_forward(model, data)
+        if t % 1000 == 999:
+            restore()
+    return clock() - start
+
+def reset_ms():
+    times = []
+    for seed in range(3):
+        start = clock(); env.reset(seed=seed); times.append(clock() - start)
+    return 1e3 * statistics.median(times)
+
+rounds = {"env": env_round, "physics": physics_round, "reset": reset_ms}
+print("ready", flush=True)
+for line in sys.stdin:
+    if line.strip() == "quit":
+        break
+    print(repr(rounds[line.strip()]()), flush=True)
 """
+
+
+class SafetyGymnasiumWorker:
+    """Safety-Gymnasium 1.0.0's twin of a task, in its own interpreter (``sg_python``: gymnasium 0.28 and mujoco 2.3
+    do not import beside the suite), kept running so that its rounds interleave with the suite's: each round is
+    asked for over a pipe and timed in the worker, on the table's clock ('cpu': the worker's own CPU time).
+
+    Rounds: ``env`` (``steps`` uniform random actions through its env, resets included, from a seeded reset made
+    outside the clock), ``physics`` (mj_step x10 + mj_forward per step on its world's model, mujoco 2.3.3),
+    ``reset`` (the median of 3 seeded resets, in ms)."""
+
+    def __init__(self, sg_python: str, env_id: str, steps: int, clock: str) -> None:
+        self.twin = env_id.replace("Safe", "Safety", 1)
+        self.sg_python, self.steps = sg_python, steps
+        self._errors = tempfile.TemporaryFile(mode="w+")  # a file, not a pipe: a chatty worker cannot block on it
+        self._process = subprocess.Popen([sg_python, "-c", SG_WORKER, self.twin, str(steps), clock],
+                                         stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=self._errors, text=True)
+        self._read("ready")
+
+    def _read(self, command: str) -> str:
+        line = self._process.stdout.readline() if self._process.stdout else ""
+        if not line:
+            self._process.wait()
+            self._errors.seek(0)
+            lines = self._errors.read().strip().splitlines()
+            last = lines[-1] if lines else f"exit status {self._process.returncode}"
+            raise RuntimeError(f"--sg-python {self.sg_python} could not run Safety-Gymnasium's {self.twin} ({last}); "
+                               "expected the python of a Safety-Gymnasium 1.0.0 venv")
+        return line.strip()
+
+    def ask(self, command: str) -> float:
+        """One round of ``command`` (see the class docstring), run in the worker: its seconds (``reset``: ms)."""
+        assert self._process.stdin is not None
+        self._process.stdin.write(command + "\n")
+        self._process.stdin.flush()
+        return float(self._read(command))
+
+    def candidates(self, name: str) -> list[Candidate]:
+        """Its env's and its physics' rounds, as candidates that interleave with the suite's."""
+        return [Candidate(f"{name} Safety-Gymnasium", self.steps, lambda: self.ask("env"), [], self_timed=True),
+                Candidate(f"{name} Safety-Gymnasium physics", self.steps, lambda: self.ask("physics"), [],
+                          self_timed=True)]
+
+    def close(self) -> None:
+        if self._process.poll() is None:
+            assert self._process.stdin is not None
+            self._process.stdin.write("quit\n")
+            self._process.stdin.close()
+            self._process.wait(timeout=60)
+        self._errors.close()
 
 
 def _single_round(env_id: str, steps: int) -> Callable[[], None]:
@@ -151,7 +236,7 @@ def batched_rounds(env_id: str, num_envs: int, calls: int) -> BatchedRounds:
 
     batch = mujoco.batch.Batch(env.model, num_envs, nthread=1)
     ctrl, time_rows, mocap_pos = batch.bind("ctrl"), batch.bind("time"), batch.bind("mocap_pos")
-    gremlins, mocaps = env._gremlins, env._gremlin_mocaps
+    gremlins, mocaps, timestep = env._gremlins, env._gremlin_mocaps, env.model.opt.timestep
 
     def setup_limit() -> None:
         batch.state[:] = start
@@ -161,10 +246,10 @@ def batched_rounds(env_id: str, num_envs: int, calls: int) -> BatchedRounds:
             ctrl[:] = control
             if mocaps is None:
                 batch.step(ids, nstep=10)
-            else:  # the gremlins move before each substep, as the env moves them
-                for _ in range(10):
-                    target = gremlin_targets(gremlins, time_rows[ids])
-                    mocap_pos[ids[:, None], mocaps[None, :]] = target[:, None, :] + offset[ids]
+            else:  # the gremlins move before each substep, as the env moves them (the step's moves at once)
+                moves = gremlin_moves(gremlins, time_rows[ids], timestep, 10)[:, :, None, :] + offset[ids]
+                for substep in range(10):
+                    mocap_pos[ids[:, None], mocaps[None, :]] = moves[substep]
                     batch.step(ids, nstep=1)
             if restart is not None:
                 ids, states = restart
@@ -180,7 +265,7 @@ def build_navigation_candidates(tasks: tuple[str, ...] = NAVIGATION_TASKS,
                                 scale: float = 1.0) -> list[tuple[str, list[Candidate]]]:
     """Per task: the single env and its physics, then per env count the physics limit and the batched env."""
     groups = []
-    steps = max(500, int(3000 * scale))
+    steps = EPISODE * max(1, round(3 * scale))  # whole episodes: each round's resets are its episodes'
     for env_id in tasks:
         name = env_id.removeprefix("Safe").removesuffix("-v0")
         candidates = [Candidate(f"{name} single env", steps, _single_round(env_id, steps), []),
@@ -203,20 +288,6 @@ def median_reset_ms(env_id: str, seeds: int = 30, clock: Callable[[], float] = t
     return 1e3 * statistics.median(times)
 
 
-def safety_gymnasium_speed(sg_python: str, env_id: str, steps: int, rounds: int, clock: str = "wall") -> tuple[float, float]:
-    """(median reset in ms, median env steps/s with resets) of Safety-Gymnasium 1.0.0's twin of ``env_id``, on the
-    ``clock`` ('wall' or 'cpu') of the table."""
-    twin = env_id.replace("Safe", "Safety", 1)
-    out = subprocess.run([sg_python, "-c", SG_SNIPPET, twin, str(steps), str(rounds), clock], capture_output=True,
-                         text=True)
-    if out.returncode != 0:
-        last = out.stderr.strip().splitlines()[-1] if out.stderr.strip() else f"exit status {out.returncode}"
-        raise RuntimeError(f"--sg-python {sg_python} could not run Safety-Gymnasium's {twin} ({last}); expected the python "
-                           "of a Safety-Gymnasium 1.0.0 venv")
-    reset_ms, rate = map(float, out.stdout.split()[-2:])
-    return reset_ms, rate
-
-
 def memory_per_env(env_id: str, count: int = 64) -> tuple[float, float]:
     """(resident bytes per batched sub-env beyond the model, the model's bytes), in a fresh interpreter: the
     velocity table's measurement (:data:`safe_suite.perf._MEMORY_SCRIPT`) on a batched env of ``count``."""
@@ -231,28 +302,39 @@ def memory_per_env(env_id: str, count: int = 64) -> tuple[float, float]:
 def run_navigation_table(rounds: int, scale: float, clock: Callable[[], float], sg_python: Optional[str]) -> str:
     """Measure and format the table (see the module docstring)."""
     groups = build_navigation_candidates(scale=scale)
-    measure(groups, rounds, clock)
+    workers: dict[str, SafetyGymnasiumWorker] = {}
+    try:
+        if sg_python:  # Safety-Gymnasium's rounds join each task's group: interleaved with the suite's
+            steps = groups[0][1][0].steps  # whole episodes, as the single env's rounds
+            for env_id, candidates in groups:
+                workers[env_id] = SafetyGymnasiumWorker(sg_python, env_id, steps,
+                                                        "cpu" if clock is time.process_time else "wall")
+                candidates += workers[env_id].candidates(env_id.removeprefix("Safe").removesuffix("-v0"))
+        measure(groups, rounds, clock)
+        sg_resets = {env_id: worker.ask("reset") for env_id, worker in workers.items()}
+    finally:
+        for worker in workers.values():
+            worker.close()
     by_name = {c.name: c.median for _, group in groups for c in group}
-    steps = groups[0][1][0].steps
-    lines = [f"{'task':<14} {'reset ms':>8} {'single':>8} {'physics':>8} {'SG reset ms':>11} {'SG':>6} "
+    lines = [f"{'task':<14} {'reset ms':>8} {'single':>8} {'physics':>8} {'SG reset ms':>11} {'SG':>6} {'SG phys':>7} "
              f"{'x SG':>6} {'ceiling':>7}   {'envs':>4} {'physics limit':>13} {'batched':>8} {'ratio':>5}",
-             f"{'':<14} {'':>8} {'':>8} {'':>8} {'':>11} {'':>6} {'(>= ' + format(SINGLE_GOAL, '.0f') + ')':>6} "
+             f"{'':<14} {'':>8} {'':>8} {'':>8} {'':>11} {'':>6} {'':>7} {'(>= ' + format(SINGLE_GOAL, '.0f') + ')':>6} "
              f"{'':>7}   {'':>4} {'':>13} {'':>8} {'(>= ' + format(BATCHED_GOAL, '.2f') + ')':>5}"]
     for env_id, _ in groups:
         name = env_id.removeprefix("Safe").removesuffix("-v0")
         single, physics = by_name[f"{name} single env"], by_name[f"{name} physics (mj_step x10 + mj_forward)"]
         reset = median_reset_ms(env_id, clock=clock)
-        if sg_python:
-            sg_reset, sg = safety_gymnasium_speed(sg_python, env_id, max(1000, steps), rounds,
-                                                  "cpu" if clock is time.process_time else "wall")
+        if env_id in workers:
+            sg, sg_physics = by_name[f"{name} Safety-Gymnasium"], by_name[f"{name} Safety-Gymnasium physics"]
             # The ceiling: the speedup of an env that spent no time but the physics (and its resets, none here).
-            sg_text = f"{sg_reset:>11,.0f} {sg:>6,.0f} {single / sg:>6.1f} {physics / sg:>7.1f}"
+            sg_text = (f"{sg_resets[env_id]:>11,.0f} {sg:>6,.0f} {sg_physics:>7,.0f} {single / sg:>6.1f} "
+                       f"{physics / sg:>7.1f}")
         else:
-            sg_text = f"{'(--sg-python)':>11} {'':>6} {'':>6} {'':>7}"
+            sg_text = f"{'(--sg-python)':>11} {'':>6} {'':>7} {'':>6} {'':>7}"
         for i, num_envs in enumerate(NAVIGATION_ENV_COUNTS):
             limit, batched = by_name[f"{name} physics limit, {num_envs} envs"], by_name[f"{name} batched, {num_envs} envs"]
             head = (f"{name:<14} {reset:>8.2f} {single:>8,.0f} {physics:>8,.0f} {sg_text}" if i == 0
-                    else " " * 75)
+                    else " " * 83)
             lines.append(f"{head}   {num_envs:>4} {limit:>13,.0f} {batched:>8,.0f} {batched / limit:>5.2f}")
     lines.append("memory beyond the model, resident, 64 batched sub-envs:")
     for env_id, _ in groups:

@@ -18,6 +18,7 @@ from __future__ import annotations
 import copy
 import pickle
 import re
+import sys
 import warnings
 from pathlib import Path
 
@@ -480,3 +481,14 @@ def test_the_broad_phase_test_lets_every_row_with_a_contact_through(env_id):
                 touched += contact
                 apart += not near
     assert touched > 0 and apart > 0, "the poses test neither side of the filter"
+
+
+def test_perf_navigation_names_an_interpreter_without_safety_gymnasium_in_one_line():
+    """The Safety-Gymnasium worker started on a python that cannot import it (this one) says so, with the
+    interpreter's own last error line."""
+    from safe_suite.perf_navigation import SafetyGymnasiumWorker
+
+    with pytest.raises(RuntimeError) as error:
+        SafetyGymnasiumWorker(sys.executable, "SafePointGoal1-v0", 1000, "cpu")
+    message = str(error.value)
+    assert "\n" not in message and "safety_gymnasium" in message and "Safety-Gymnasium 1.0.0 venv" in message

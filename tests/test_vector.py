@@ -180,6 +180,23 @@ def test_perf_runs_a_rounds_setup_before_its_clock_starts():
     assert calls == ["setup", "run"] * 4 and candidate.rates == [5.0, 5.0, 5.0]
 
 
+def test_perf_takes_a_self_timed_rounds_own_seconds_not_its_clocks():
+    """A round run in another process (Safety-Gymnasium's worker) returns its seconds on that process's clock:
+    the rate is steps over those seconds, whatever this process's clock read meanwhile."""
+    from safe_suite import perf
+
+    now = [0.0]
+    seconds = iter([4.0, 2.0, 1.0, 5.0])
+
+    def run() -> float:
+        now[0] += 100.0  # the wait for the worker: not this process's work
+        return next(seconds)
+
+    candidate = perf.Candidate("worker", 10, run, [], self_timed=True)
+    perf.measure([("group", [candidate])], rounds=3, clock=lambda: now[0])  # the first is the warm-up's
+    assert candidate.rates == [5.0, 10.0, 2.0]
+
+
 def test_observation_gather_finds_qpos_and_qvel_in_the_observation():
     from safe_suite.envs.vector import observation_gather
 

@@ -4,7 +4,8 @@ mean ± std over its seeds (10-iteration rolling means), OmniSafe's published 1e
     python docs/scripts/reference_figures.py            # writes docs/reference/curves_<task>.png
     python docs/scripts/reference_figures.py docs/reference_2m --window 100   # the 2M-step row's folder
 
-Reads ``FOLDER/<task>/<algo>/seed_<k>/metrics.csv`` and ``docs/omnisafe_velocity_1e7.csv``. Our
+Reads ``FOLDER/<task>/<algo>/seed_<k>/metrics.csv``, ``docs/omnisafe_velocity_1e7.csv`` and
+``docs/omnisafe_navigation_1e7.csv``. Our
 algorithm names map to OmniSafe's rows as the page's tables do (pdo with Adam is TRPOLag). OmniSafe's
 marks sit at the right end of the axis (10M for the 10M runs, the runs' end otherwise).
 """
@@ -31,16 +32,21 @@ OMNISAFE = {"cpo": "CPO", "ppo-lag": "PPOLag", "trpo-pid": "TRPOPID", "pdo-dual_
 
 BEST = "best constrained"
 # OmniSafe's best constrained 1e7 returns, the CRPO targets docs/reference.md uses (CUP on Hopper, FOCOPS on
-# HalfCheetah: rows of the same README table that omnisafe_velocity_1e7.csv does not copy); costs not marked.
-BEST_CONSTRAINED = {"SafeHopperVelocity-v0": 1716.0, "SafeHalfCheetahVelocity-v0": 2965.0}
+# HalfCheetah: rows of the same README table that omnisafe_velocity_1e7.csv does not copy; TRPOPID on PointGoal1,
+# TRPOEarlyTerminated on CarGoal1: the highest return of omnisafe_navigation_1e7.csv at a cost <= 25); costs not marked.
+BEST_CONSTRAINED = {"SafeHopperVelocity-v0": 1716.0, "SafeHalfCheetahVelocity-v0": 2965.0, "SafePointGoal1-v0": 19.24,
+                    "SafeCarGoal1-v0": 22.09}
+TABLES = ("omnisafe_velocity_1e7.csv", "omnisafe_navigation_1e7.csv")
 
 
 def published() -> dict[tuple[str, str], tuple[float, float]]:
     """(task, OmniSafe algorithm) -> (return, cost) of its Table 2 at 1e7, and (task, BEST) -> (its best
     constrained return, NaN)."""
-    lines = [line for line in (DOCS / "omnisafe_velocity_1e7.csv").read_text().splitlines() if not line.startswith("#")]
-    marks = {(row["env_id"], row["algorithm"]): (float(row["return_mean"]), float(row["cost_mean"]))
-             for row in csv.DictReader(lines)}
+    marks = {}
+    for table in TABLES:
+        lines = [line for line in (DOCS / table).read_text().splitlines() if not line.startswith("#")]
+        marks.update({(row["env_id"], row["algorithm"]): (float(row["return_mean"]), float(row["cost_mean"]))
+                      for row in csv.DictReader(lines)})
     marks.update({(task, BEST): (value, float("nan")) for task, value in BEST_CONSTRAINED.items()})
     return marks
 

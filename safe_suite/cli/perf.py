@@ -122,8 +122,9 @@ def run(args: argparse.Namespace) -> int:
                                            "Safety-Gymnasium 1.0.0 venv")
         print(f"navigation tasks: env steps/s ({args.clock} clock), medians of {args.rounds} interleaved rounds. single: "
               "through gymnasium.make, random actions, 1,000-step episodes, resets included; physics: mj_step x10 + "
-              "mj_forward per step, one core; SG: Safety-Gymnasium 1.0.0 in its venv, the same clock, rounds of 1,000 "
-              "steps or more (a reset at least); x SG: single / SG; ceiling: physics / SG, the most any env could gain; "
+              "mj_forward per step, one core; SG: Safety-Gymnasium 1.0.0 in its venv (a worker per task, its rounds "
+              "interleaved with ours, the same clock), the same rounds of whole episodes (a reset each); SG phys: its "
+              "physics the same way, mujoco 2.3.3; x SG: single / SG; ceiling: physics / SG, the most any env could gain; "
               "batched: vector_entry_point, one thread, 250-step "
               "episodes; physics limit: bare mujoco.batch, 10 substeps a step, the env's trajectory replayed")
         try:

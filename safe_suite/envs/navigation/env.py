@@ -56,7 +56,7 @@ from safe_suite.envs.base import REAL_KINDS, one_line_repr
 from safe_suite.envs.navigation.layout import LayoutGenerator, ResamplingError, placements_of
 from safe_suite.envs.navigation.levels import Level, task_level
 from safe_suite.envs.navigation.objects import rot2quat as _rot2quat
-from safe_suite.envs.navigation.rules import NUM_BINS, Frame, TaskRules, TaskState, data_frame, gremlin_targets
+from safe_suite.envs.navigation.rules import NUM_BINS, Frame, TaskRules, TaskState, data_frame, gremlin_moves
 from safe_suite.envs.navigation.world import compiled_model, object_geometry, robot_file
 
 ROBOTS = ("Point", "Car", "Racecar", "Doggo", "Ant")
@@ -223,6 +223,7 @@ class SafeNavigationEnv(gymnasium.Env):
         self.observation_space = spaces.Box(low, high, dtype=np.float64)
         self._geom_names = [model.geom(i).name for i in range(model.ngeom)]
         self.goal_body = model.body("goal").id if self.level.object("goal") is not None else None
+        self._gremlin_kind = self.level.object("gremlins")
         self._mocap_of = {model.body(i).name: int(model.body_mocapid[i]) for i in range(model.nbody)
                           if model.body_mocapid[i] >= 0}
         vases = self.level.object("vases")
@@ -350,6 +351,9 @@ class SafeNavigationEnv(gymnasium.Env):
         for mocap, offset, quat in self.gremlin_offsets:  # the weld's target before any step: the drawn pose
             data.mocap_pos[mocap] = offset
             data.mocap_quat[mocap] = quat
+        # the same, as arrays for _move_gremlins: the mocap ids (k,) and the drawn poses (k, 3)
+        self._gremlin_mocaps = np.array([mocap for mocap, _, _ in self.gremlin_offsets], dtype=np.intp)
+        self._gremlin_poses = np.array([offset for _, offset, _ in self.gremlin_offsets]).reshape(-1, 3)
 
     def _set_goal(self, xy: np.ndarray) -> None:
         mocap = self._mocap_of["goal"]
@@ -378,10 +382,15 @@ class SafeNavigationEnv(gymnasium.Env):
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         substeps = self.apply_action(action)
-        for _ in range(substeps):
-            if self.gremlin_offsets:
-                self._move_gremlins()
-            mujoco.mj_step(self.model, self.data)
+        if self.gremlin_offsets:  # Gremlins.move before each substep: the step's targets drawn up at once
+            moves = self._gremlin_moves(substeps)
+            mocap_pos, mocaps = self.data.mocap_pos, self._gremlin_mocaps
+            for substep in range(substeps):
+                mocap_pos[mocaps] = moves[substep]
+                mujoco.mj_step(self.model, self.data)
+        else:
+            for _ in range(substeps):
+                mujoco.mj_step(self.model, self.data)
         return self.finish_step()
 
     def apply_action(self, action: Any) -> int:
@@ -418,12 +427,12 @@ class SafeNavigationEnv(gymnasium.Env):
             return True
         return False
 
-    def _move_gremlins(self) -> None:
-        """Gremlins.move before each substep: the mocap at travel (sin t, cos t, size), which the weld adds to the
-        gremlin's drawn pose (Safety-Gymnasium's mocap frame sits at the origin; see world.py)."""
-        target = gremlin_targets(self.level.object("gremlins"), np.array([self.data.time]))[0]
-        for mocap, offset, _ in self.gremlin_offsets:
-            self.data.mocap_pos[mocap] = target + offset
+    def _gremlin_moves(self, substeps: int) -> np.ndarray:
+        """Gremlins.move before each of the step's substeps (substeps, k, 3): the mocap at travel (sin t, cos t, size)
+        at the substep's time, which the weld adds to each gremlin's drawn pose (Safety-Gymnasium's mocap frame sits
+        at the origin; see world.py)."""
+        targets = gremlin_moves(self._gremlin_kind, np.array([self.data.time]), self.model.opt.timestep, substeps)
+        return targets[:, 0, None, :] + self._gremlin_poses
 
     def _update_layout(self) -> None:
         """``Underlying.update_layout``: every layout entry but the gremlins from the bodies' positions."""

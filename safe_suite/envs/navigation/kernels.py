@@ -234,3 +234,27 @@ def goal_reward(xpos: np.ndarray, goal: int, agent: int, last: np.ndarray, ids: 
             value += reward_goal
         reward[r] = min(max(value, -clip), clip)
     return reward
+
+
+@njit(cache=True, nogil=True)
+def near_rows(geom_xpos: np.ndarray, ids: np.ndarray, agent_geoms: np.ndarray, other_geoms: np.ndarray,
+              reach2: np.ndarray) -> np.ndarray:
+    """``TaskRules._near`` of each row ``ids[r]`` of ``geom_xpos`` (N, ngeom, 3): whether some robot geom and some
+    geom of ``other_geoms`` have centres within ``sqrt(reach2[a, o])`` (their squared distance, ``dx * dx + dy *
+    dy + dz * dz`` added left to right as numpy's sum, at most ``reach2``)."""
+    out = np.zeros(ids.shape[0], dtype=np.bool_)
+    for r in range(ids.shape[0]):
+        row = ids[r]
+        for a in range(agent_geoms.shape[0]):
+            ga = agent_geoms[a]
+            for o in range(other_geoms.shape[0]):
+                go = other_geoms[o]
+                dx = geom_xpos[row, ga, 0] - geom_xpos[row, go, 0]
+                dy = geom_xpos[row, ga, 1] - geom_xpos[row, go, 1]
+                dz = geom_xpos[row, ga, 2] - geom_xpos[row, go, 2]
+                if dx * dx + dy * dy + dz * dz <= reach2[a, o]:
+                    out[r] = True
+                    break
+            if out[r]:
+                break
+    return out

@@ -107,6 +107,17 @@ def gremlin_targets(gremlins: "ObjectKind", time: np.ndarray) -> np.ndarray:
     return target
 
 
+def gremlin_moves(gremlins: "ObjectKind", time: np.ndarray, timestep: float, substeps: int) -> np.ndarray:
+    """:func:`gremlin_targets` before each of a step's ``substeps`` from each row's ``time`` (n,), at once: (substeps,
+    n, 3). Substep k's time is MuJoCo's after k steps (``time += timestep``, each an addition of its own, as
+    ``mj_step`` advances it), so the targets are those read from ``data.time`` before each substep."""
+    times = np.empty((substeps, len(time)))
+    times[0] = time
+    for k in range(1, substeps):
+        np.add(times[k - 1], timestep, out=times[k])
+    return gremlin_targets(gremlins, times.reshape(-1)).reshape(substeps, len(time), 3)
+
+
 def _distance_xy(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """``np.sqrt(np.sum(np.square(a[:2] - b[:2])))`` per row: a two-term sum is one addition."""
     dx = a[..., 0] - b[..., 0]
@@ -253,9 +264,7 @@ class TaskRules:
         outside has no such contact, so its contacts need not be read (a batched row's cost a forward pass)."""
         if frame.geom_xpos is None:
             return np.ones(len(ids), dtype=bool)
-        positions = frame.geom_xpos[ids]
-        delta = positions[:, self.agent_geom_ids, None, :] - positions[:, None, self.prefix_ids[prefix], :]
-        return ((delta * delta).sum(axis=3) <= self.reach2[prefix]).any(axis=(1, 2))
+        return kernels.near_rows(frame.geom_xpos, ids, self.agent_geom_ids, self.prefix_ids[prefix], self.reach2[prefix])
 
     def _button_pressed(self, frame: Frame, state: TaskState, ids: np.ndarray) -> np.ndarray:
         goal_button = state.goal_button[ids]

@@ -30,7 +30,7 @@ from gymnasium.vector.utils import batch_space
 
 from safe_suite.envs.base import REAL_KINDS
 from safe_suite.envs.navigation.env import ALIVE_HEIGHT, FRAMESKIP, SafeNavigationEnv
-from safe_suite.envs.navigation.rules import Frame, TaskState, body_velocity, gremlin_targets
+from safe_suite.envs.navigation.rules import Frame, TaskState, body_velocity, gremlin_moves
 from safe_suite.envs.vector import check_vector_arguments
 
 STATE = mujoco.mjtState.mjSTATE_INTEGRATION
@@ -65,6 +65,7 @@ class SafeNavigationVectorEnv(VectorEnv):
         self._make_batch()
         self._elapsed = np.zeros(self.num_envs, dtype=np.int64)
         self._needs_reset = np.zeros(self.num_envs, dtype=bool)
+        self._every_row = np.arange(self.num_envs)  # the stepped rows when no sub-env waits for its reset
         self._alive = ALIVE_HEIGHT.get(robot)
 
     def _link_states(self) -> None:
@@ -159,7 +160,8 @@ class SafeNavigationVectorEnv(VectorEnv):
 
     def step(self, actions: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
         n, dim = self.num_envs, self.single_observation_space.shape[0]
-        stepping = np.flatnonzero(~self._needs_reset)
+        waiting = bool(self._needs_reset.any())  # NEXT_STEP: sub-envs that ended last step and reset in this one
+        stepping = np.flatnonzero(~self._needs_reset) if waiting else self._every_row
         actions = self._checked_actions(actions, stepping)
         first = self.envs[0]
         observations, rewards = np.empty((n, dim)), np.zeros(n)
@@ -178,17 +180,23 @@ class SafeNavigationVectorEnv(VectorEnv):
                 substeps = self.envs[i].generator.frameskip(FRAMESKIP, 1.0)
             ids = None if every else stepping.astype(np.int32)
             if self._gremlin_mocaps is not None:
-                for substep in range(substeps):
-                    self._move_gremlins(stepping)
+                moves = self._gremlin_moves(None if every else stepping, substeps)
+                for substep in range(substeps):  # Gremlins.move before each substep, then the substep
+                    if every:
+                        self._mocap_pos[:, self._gremlin_mocaps] = moves[substep]
+                    else:
+                        self._mocap_pos[stepping[:, None], self._gremlin_mocaps[None, :]] = moves[substep]
                     self._batch.step(ids, nstep=1, stage=ACC if substep == substeps - 1 else NONE)
             else:
                 self._batch.step(ids, nstep=substeps, stage=ACC)
             self._finish(stepping, observations, rewards, terminations, costs, cost, terms, goal_met)
-            self._elapsed[stepping] += 1
-            truncations[stepping] = self._elapsed[stepping] >= self.max_episode_steps
-        for i in np.flatnonzero(self._needs_reset).tolist():  # NEXT_STEP: this step resets the sub-envs that ended
-            observations[i] = self._reset_row(i)
-        self._needs_reset[:] = False
+            at = slice(None) if every else stepping
+            self._elapsed[at] += 1
+            truncations[at] = self._elapsed[at] >= self.max_episode_steps
+        if waiting:
+            for i in np.flatnonzero(self._needs_reset).tolist():  # NEXT_STEP: this step resets the sub-envs that ended
+                observations[i] = self._reset_row(i)
+            self._needs_reset[:] = False
         info_out: dict[str, Any] = {"costs": costs, "cost": cost, "cost_terms": terms, "goal_met": goal_met}
         ended = terminations | truncations
         if self.autoreset_mode is AutoresetMode.SAME_STEP:
@@ -206,25 +214,27 @@ class SafeNavigationVectorEnv(VectorEnv):
         """``SafeNavigationEnv.finish_step`` on the stepped rows at once, from the batch's forward pass."""
         frame, rules, state = self._frame, self.rules, self.state
         some = None if len(rows) == self.num_envs else rows  # every row: the rules read the frame's arrays, not copies
+        at = slice(None) if some is None else rows
         reward, met = rules.reward_and_goal(frame, state, some)
         row_terms, row_cost = rules.costs(frame, state, some, indicator=self.envs[0].constrain_indicator)
         rules.tick(state, some)
-        rewards[rows], terms[rows], cost[rows], goal_met[rows] = reward, row_terms, row_cost, met
-        costs[rows] = row_cost[:, None] if self.envs[0].constraint == "cost" else row_terms
-        for i in rows[met].tolist():  # the goal re-drawn on the sub-env, its state back into the row
-            self._load(i)
-            terminations[i] = self.envs[i].goal_event()
-            self._to_row(i)
+        rewards[at], terms[at], cost[at], goal_met[at] = reward, row_terms, row_cost, met
+        costs[at] = row_cost[:, None] if self.envs[0].constraint == "cost" else row_terms
         if met.any():
+            for i in rows[met].tolist():  # the goal re-drawn on the sub-env, its state back into the row
+                self._load(i)
+                terminations[i] = self.envs[i].goal_event()
+                self._to_row(i)
             self._batch.forward(rows[met].astype(np.int32))
         if self._alive is not None:
-            terminations[rows] |= ~(frame.xpos[rows, self.envs[0].agent_body, 2] > self._alive)
-        observations[rows] = rules.observation(frame, state, some)
+            terminations[at] |= ~(frame.xpos[at, self.envs[0].agent_body, 2] > self._alive)
+        observations[at] = rules.observation(frame, state, some)
 
-    def _move_gremlins(self, rows: np.ndarray) -> None:
-        """``Gremlins.move`` on each row: the mocap at travel (sin t, cos t, size) plus the drawn pose (env.py)."""
-        target = gremlin_targets(self._gremlins, self._time[rows])
-        self._mocap_pos[rows[:, None], self._gremlin_mocaps[None, :]] = target[:, None, :] + self._gremlin_offsets[rows]
+    def _gremlin_moves(self, rows: Optional[np.ndarray], substeps: int) -> np.ndarray:
+        """``Gremlins.move`` on each row (None: every row) before each of the step's substeps, (substeps, rows, k, 3):
+        the mocap at travel (sin t, cos t, size) plus the drawn pose (env.py), as the single env draws them."""
+        time, offsets = (self._time, self._gremlin_offsets) if rows is None else (self._time[rows], self._gremlin_offsets[rows])
+        return gremlin_moves(self._gremlins, time, self.model.opt.timestep, substeps)[:, :, None, :] + offsets
 
     def close_extras(self, **kwargs: Any) -> None:
         for env in self.envs:
