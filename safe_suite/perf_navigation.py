@@ -11,8 +11,10 @@ state, the fastest any env of the task can step on one core (and the same of Saf
 world model in its mujoco 2.3.3: "SG phys").
 
 Batched env (1, 16 and 64 sub-envs, ``vector_entry_point``, one thread): env steps/s beside the physics
-limit, a bare ``mujoco.batch.Batch`` of the same model stepping the env's own controls ten substeps a
-step (moving the gremlins before each substep where the level has them, as the env does) and restarting
+limit, a bare ``mujoco.batch.Batch`` of the same model stepping the env's own controls ten substeps and
+a forward pass a step (the observation reads the sensors and positions at the new state, as the physics
+column's ``mj_forward``; moving the gremlins before each substep where the level has them, as the env
+does) and restarting
 the same rows in the same states (the env's trajectory, recorded and replayed);
 episodes are cut at 250 steps so that every round restarts sub-envs.
 
@@ -46,6 +48,7 @@ BATCHED_GOAL = 0.80  # the batched env / the physics limit
 BATCHED_EPISODE = 250  # steps: episodes cut short so that each round restarts sub-envs
 EPISODE = 1000  # steps: the single env's (and Safety-Gymnasium's) time limit; its rounds are whole episodes
 STATE = mujoco.mjtState.mjSTATE_INTEGRATION
+ACC, NONE = mujoco.mjtStage.mjSTAGE_ACC, mujoco.mjtStage.mjSTAGE_NONE
 
 SG_WORKER = """
 import statistics, sys, time, warnings
@@ -252,13 +255,13 @@ def batched_rounds(env_id: str, num_envs: int, calls: int) -> BatchedRounds:
     def run_limit() -> None:
         for control, ids, restart, offset in zip(controls, stepped, restarts, offsets):
             ctrl[:] = control
-            if mocaps is None:
-                batch.step(ids, nstep=10)
+            if mocaps is None:  # ten substeps and the forward pass at the new state the observation reads
+                batch.step(ids, nstep=10, stage=ACC)
             else:  # the gremlins move before each substep, as the env moves them (the step's moves at once)
                 moves = gremlin_moves(gremlins, time_rows[ids], timestep, 10)[:, :, None, :] + offset[ids]
                 for substep in range(10):
                     mocap_pos[ids[:, None], mocaps[None, :]] = moves[substep]
-                    batch.step(ids, nstep=1)
+                    batch.step(ids, nstep=1, stage=ACC if substep == 9 else NONE)
             if restart is not None:
                 ids, states = restart
                 batch.state[ids] = states

@@ -126,7 +126,8 @@ def run(args: argparse.Namespace) -> int:
               "interleaved with ours, the same clock), the same rounds of whole episodes (a reset each); SG phys: its "
               "physics the same way, mujoco 2.3.3; x SG: single / SG; ceiling: physics / SG, the most any env could gain; "
               "batched: vector_entry_point, one thread, 250-step "
-              "episodes; physics limit: bare mujoco.batch, 10 substeps a step, the env's trajectory replayed")
+              "episodes; physics limit: bare mujoco.batch, 10 substeps and a forward pass a step (as the physics "
+              "column), the env's trajectory replayed")
         try:
             print(run_navigation_table(args.rounds, args.scale, clock, args.sg_python))
         except RuntimeError as error:  # --sg-python is not a Safety-Gymnasium 1.0.0 interpreter
