@@ -1,9 +1,10 @@
 """The committed reference runs (docs/reference/<task>/<algo>/seed_<k>/, the 10M-step table, and
 docs/reference_2m/, the 2M-step row) reproduce from their config.json.
 
-The suite re-runs the first iteration of each task and algorithm's seed 0 (a 10M-step run's 20,000-step
-iterations take a few seconds each, and the table grows to a few seeds of 7 algorithms on 4 tasks);
-``python -m algos.reproduce docs/reference*/*/*/seed_* --iterations 5`` checks 5 iterations of every run.
+The suite re-runs the first iteration of each velocity task and algorithm's seed 0, and of CRPO's seed 0 on each
+navigation task (a 10M-step run's 20,000-step iterations take a few seconds each, a navigation one about three
+times a Hopper one, and the table grows to a few seeds of 7 algorithms on 4 tasks: the suite's 10 minutes hold
+these); ``python -m algos.reproduce docs/reference*/*/*/seed_* --iterations 5`` checks 5 iterations of every run.
 """
 
 from pathlib import Path
@@ -17,7 +18,14 @@ torch.set_num_threads(1)
 
 DOCS = Path(__file__).resolve().parents[1] / "docs"
 FOLDERS = (DOCS / "reference", DOCS / "reference_2m")
-RUNS = sorted(path.parent for folder in FOLDERS for path in folder.glob("*/*/seed_0/config.json"))
+
+def _checked_here(run: Path) -> bool:
+    """Every algorithm's seed 0 on the velocity tasks; CRPO's alone on the navigation tasks (see the docstring)."""
+    return run.parents[1].name.endswith("Velocity-v0") or run.parent.name == "crpo"
+
+
+RUNS = sorted(path.parent for folder in FOLDERS for path in folder.glob("*/*/seed_0/config.json")
+              if _checked_here(path.parent))
 
 
 def test_there_are_reference_runs():
