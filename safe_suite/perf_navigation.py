@@ -288,6 +288,19 @@ def build_navigation_candidates(tasks: tuple[str, ...] = NAVIGATION_TASKS,
     return groups
 
 
+def navigation_training_row(env_id: str = "SafePointGoal1-v0", scale: float = 1.0) -> Any:
+    """The training table's row of a navigation task (``safe-suite perf --tables training``, after the robots): the
+    physics limit and the batched env of the trainer's sub-env count (:func:`batched_rounds`, one thread, 250-step
+    episodes), the single env, and the training run of ``measure_training``."""
+    from safe_suite.perf import TRAINING_ENVS, TRAINING_STEPS, TrainingRow
+
+    steps = max(20, round(TRAINING_STEPS * scale / TRAINING_ENVS)) * TRAINING_ENVS
+    rounds = batched_rounds(env_id, TRAINING_ENVS, max(BATCHED_EPISODE + 10, steps // TRAINING_ENVS))
+    name = env_id.removeprefix("Safe").removesuffix("-v0")
+    return TrainingRow(name, env_id, [rounds.limit, Candidate(f"{name} single env", steps, _single_round(env_id, steps), []),
+                                      rounds.batched], max(steps, EPISODE))
+
+
 def median_reset_ms(env_id: str, seeds: int = 30, clock: Callable[[], float] = time.perf_counter) -> float:
     env = gymnasium.make(env_id).unwrapped
     env.reset(seed=0)

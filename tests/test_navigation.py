@@ -492,3 +492,15 @@ def test_perf_navigation_names_an_interpreter_without_safety_gymnasium_in_one_li
         SafetyGymnasiumWorker(sys.executable, "SafePointGoal1-v0", 1000, "cpu")
     message = str(error.value)
     assert "\n" not in message and "safety_gymnasium" in message and "Safety-Gymnasium 1.0.0 venv" in message
+
+
+def test_perf_training_table_has_a_pointgoal1_row(tmp_path):
+    """``safe-suite perf --tables training`` times PointGoal1 as it times the robots: the physics limit, the single
+    and the batched env (20 sub-envs), and a CRPO training run of its defaults."""
+    from safe_suite.perf import format_training_table, measure_training
+    from safe_suite.perf_navigation import navigation_training_row
+
+    row = navigation_training_row(scale=0.05)
+    measure_training([row], rounds=1, folder=str(tmp_path))
+    assert all(c.rates and c.rates[0] > 0 for c in row.candidates) and row.steps_per_second > 0
+    assert format_training_table([row]).splitlines()[-1].startswith("PointGoal1")

@@ -135,6 +135,10 @@ def run(args: argparse.Namespace) -> int:
         print()
     if "training" in tables:
         rows = build_training_rows(robots, args.scale)
+        if args.robots is None:  # the default table: the six robots and PointGoal1
+            from safe_suite.perf_navigation import navigation_training_row
+
+            rows.append(navigation_training_row(scale=args.scale))
         with tempfile.TemporaryDirectory() as folder:
             measure_training(rows, args.rounds, folder)
         steps = rows[0].steps_per_iteration if rows else TRAINING_STEPS
