@@ -41,8 +41,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "(default); cpu: the process's CPU time, all threads, steadier on a loaded machine "
                              "(for a multi-threaded batch it counts work, not elapsed time)")
     parser.add_argument("--robots", default=None,
-                        help="comma-separated robots of the velocity and training tables (default: all six), "
-                             "e.g. hopper,half_cheetah")
+                        help="comma-separated robots of the velocity and training tables (default: all six, and the "
+                             "training table's PointGoal1 row), e.g. hopper,half_cheetah")
     parser.add_argument("--sg-python", default=None,
                         help="the navigation table: python of a Safety-Gymnasium 1.0.0 venv (made by "
                              "../shared/reference/safety-gymnasium/install.sh), measured side by side as a subprocess")
