@@ -295,7 +295,7 @@ def navigation_training_row(env_id: str = "SafePointGoal1-v0", scale: float = 1.
     from safe_suite.perf import TRAINING_ENVS, TRAINING_STEPS, TrainingRow
 
     steps = max(20, round(TRAINING_STEPS * scale / TRAINING_ENVS)) * TRAINING_ENVS
-    rounds = batched_rounds(env_id, TRAINING_ENVS, max(BATCHED_EPISODE + 10, steps // TRAINING_ENVS))
+    rounds = batched_rounds(env_id, TRAINING_ENVS, steps // TRAINING_ENVS)  # the rounds' steps, as the robots' rows
     name = env_id.removeprefix("Safe").removesuffix("-v0")
     return TrainingRow(name, env_id, [rounds.limit, Candidate(f"{name} single env", steps, _single_round(env_id, steps), []),
                                       rounds.batched], max(steps, EPISODE))

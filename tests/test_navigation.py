@@ -500,7 +500,8 @@ def test_perf_training_table_has_a_pointgoal1_row(tmp_path):
     from safe_suite.perf import format_training_table, measure_training
     from safe_suite.perf_navigation import navigation_training_row
 
-    row = navigation_training_row(scale=0.05)
+    row = navigation_training_row(scale=0.02)  # 400-step rounds, 1000-step iterations
     measure_training([row], rounds=1, folder=str(tmp_path))
+    assert [c.steps for c in row.candidates] == [400] * 3 and row.steps_per_iteration == 1000
     assert all(c.rates and c.rates[0] > 0 for c in row.candidates) and row.steps_per_second > 0
     assert format_training_table([row]).splitlines()[-1].startswith("PointGoal1")
