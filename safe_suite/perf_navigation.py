@@ -122,9 +122,9 @@ class SafetyGymnasiumWorker:
         self._errors = tempfile.TemporaryFile(mode="w+")  # a file, not a pipe: a chatty worker cannot block on it
         self._process = subprocess.Popen([sg_python, "-c", SG_WORKER, self.twin, str(steps), clock],
                                          stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=self._errors, text=True)
-        self._read("ready")
+        self._read()
 
-    def _read(self, command: str) -> str:
+    def _read(self) -> str:
         line = self._process.stdout.readline() if self._process.stdout else ""
         if not line:
             self._process.wait()
@@ -140,7 +140,7 @@ class SafetyGymnasiumWorker:
         assert self._process.stdin is not None
         self._process.stdin.write(command + "\n")
         self._process.stdin.flush()
-        return float(self._read(command))
+        return float(self._read())
 
     def candidates(self, name: str) -> list[Candidate]:
         """Its env's and its physics' rounds, as candidates that interleave with the suite's."""
@@ -178,27 +178,19 @@ def _single_round(env_id: str, steps: int) -> Callable[[], None]:
 def _physics_round(env_id: str, steps: int) -> Callable[[], None]:
     """Ten ``mj_step`` and one ``mj_forward`` per env step on the task's model, from its reset state (and back
     to it every 1,000 steps, as the env's episodes restart), on the same controls; where the level has gremlins,
-    their moves before each substep as the env makes them (``_gremlin_moves``: the step's at once)."""
+    their moves before each substep as the env makes them (``SafeNavigationEnv.simulate``)."""
     env = gymnasium.make(env_id).unwrapped
     env.reset(seed=0)
     model, data = env.model, env.data
     start = np.empty(mujoco.mj_stateSize(model, STATE))
     mujoco.mj_getState(model, data, start, STATE)
     controls = np.clip(np.random.default_rng(0).uniform(-1, 1, (steps, model.nu)), env._ctrl_low, env._ctrl_high)
-    gremlins, mocaps = bool(env.gremlin_offsets), env._gremlin_mocaps
 
     def run() -> None:
         mujoco.mj_setState(model, data, start, STATE)
         for t, control in enumerate(controls):
             data.ctrl[:] = control
-            if gremlins:
-                moves = env._gremlin_moves(10)
-                for substep in range(10):
-                    data.mocap_pos[mocaps] = moves[substep]
-                    mujoco.mj_step(model, data)
-            else:
-                for _ in range(10):
-                    mujoco.mj_step(model, data)
+            env.simulate(10)  # the env's own substeps, gremlins moved
             mujoco.mj_forward(model, data)
             if t % 1000 == 999:
                 mujoco.mj_setState(model, data, start, STATE)

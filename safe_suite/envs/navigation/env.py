@@ -351,7 +351,7 @@ class SafeNavigationEnv(gymnasium.Env):
         for mocap, offset, quat in self.gremlin_offsets:  # the weld's target before any step: the drawn pose
             data.mocap_pos[mocap] = offset
             data.mocap_quat[mocap] = quat
-        # the same, as arrays for _move_gremlins: the mocap ids (k,) and the drawn poses (k, 3)
+        # the same, as arrays for simulate: the mocap ids (k,) and the drawn poses (k, 3)
         self._gremlin_mocaps = np.array([mocap for mocap, _, _ in self.gremlin_offsets], dtype=np.intp)
         self._gremlin_poses = np.array([offset for _, offset, _ in self.gremlin_offsets]).reshape(-1, 3)
 
@@ -381,8 +381,13 @@ class SafeNavigationEnv(gymnasium.Env):
     # --- step ---------------------------------------------------------------------------------------------------
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
-        substeps = self.apply_action(action)
-        if self.gremlin_offsets:  # Gremlins.move before each substep: the step's targets drawn up at once
+        self.simulate(self.apply_action(action))
+        return self.finish_step()
+
+    def simulate(self, substeps: int) -> None:
+        """The step's physics: ``substeps`` calls of ``mj_step``, the gremlins moved before each (Gremlins.move;
+        the step's targets drawn up at once)."""
+        if self.gremlin_offsets:
             moves = self._gremlin_moves(substeps)
             mocap_pos, mocaps = self.data.mocap_pos, self._gremlin_mocaps
             for substep in range(substeps):
@@ -391,7 +396,6 @@ class SafeNavigationEnv(gymnasium.Env):
         else:
             for _ in range(substeps):
                 mujoco.mj_step(self.model, self.data)
-        return self.finish_step()
 
     def apply_action(self, action: Any) -> int:
         """The first part of a step: the checked action into ``ctrl``; returns the substeps to simulate (the

@@ -181,11 +181,10 @@ class SafeNavigationVectorEnv(VectorEnv):
             ids = None if every else stepping.astype(np.int32)
             if self._gremlin_mocaps is not None:
                 moves = self._gremlin_moves(None if every else stepping, substeps)
+                mocaps = self._gremlin_mocaps
+                at_mocaps = (slice(None), mocaps) if every else (stepping[:, None], mocaps[None, :])
                 for substep in range(substeps):  # Gremlins.move before each substep, then the substep
-                    if every:
-                        self._mocap_pos[:, self._gremlin_mocaps] = moves[substep]
-                    else:
-                        self._mocap_pos[stepping[:, None], self._gremlin_mocaps[None, :]] = moves[substep]
+                    self._mocap_pos[at_mocaps] = moves[substep]
                     self._batch.step(ids, nstep=1, stage=ACC if substep == substeps - 1 else NONE)
             else:
                 self._batch.step(ids, nstep=substeps, stage=ACC)
